@@ -121,8 +121,12 @@ STAGES = ("global", "body", "shape", "full")
 #: 1.28 px at 128 px, 5.12 px at 512 px): the weights do not depend on any resolution.
 KEYPOINT_UNIT = 100.0
 OPTIMIZERS = ("lbfgsb", "adam", "auto")
+#: Box on the flow latents in latent-space fitting (standard-normal units).
+LATENT_BOUND = 6.0
 _RENDER_TERMS = ("silhouette", "parts")
 TERMS = ("silhouette", "parts", "keypoints", "joint_limits", "pose_prior", "latent", "expression")
+#: Names FitConfig.pose_prior accepts besides a PosePrior object.
+POSE_PRIORS = ("gaussian", "flow")
 
 
 # ============================================================================ public data
@@ -162,8 +166,13 @@ class FitConfig:
     cosine-wise to ``adam_lr_final`` x. lbfgsb_maxcor: L-BFGS-B memory.
     eval_size: longest side of the final IoU render (None: the input resolution).
     init_params: start from these parameters instead of the six configurations (their
-    translation is kept: no estimate). pose_prior: a :class:`ghum_dr.losses.PosePrior`
-    (default :class:`ghum_dr.losses.GaussianPosePrior` of the model's skeleton).
+    translation is kept: no estimate). pose_prior: a :class:`ghum_dr.losses.PosePrior`, or
+    ``"gaussian"`` (:class:`ghum_dr.losses.GaussianPosePrior` of the model's skeleton, the
+    default) or ``"flow"`` (:class:`ghum_dr.losses.FlowPosePrior`, the shipped
+    normalizing-flow priors). pose_latent: optimise the body (48 angles) and hand (25 each)
+    angles in the flow's latent space, theta = f(z), with the prior term 0.5 |z|^2 plus the
+    ambient Gaussian of the other angles (face, root excluded, fixed body joints), the
+    paper's hybrid; None = latent whenever the prior is a flow.
     """
 
     optimizer: str = "lbfgsb"
@@ -201,6 +210,7 @@ class FitConfig:
     progress: bool = True
     init_params: Params | None = None
     pose_prior: object | None = None
+    pose_latent: bool | None = None
 
     def validate(self) -> "FitConfig":
         if self.optimizer not in OPTIMIZERS:
@@ -223,6 +233,12 @@ class FitConfig:
                 raise InputError(f"FitConfig.{name} must be finite and >= 0, got {value!r}.")
         if self.keypoint_sigma <= 0:
             raise InputError("keypoint_sigma must be > 0.")
+        if isinstance(self.pose_prior, str) and self.pose_prior not in POSE_PRIORS:
+            raise InputError(f"pose_prior must be one of {POSE_PRIORS} or a PosePrior, got "
+                             f"{self.pose_prior!r}.")
+        if self.pose_prior is not None and not isinstance(self.pose_prior, str) \
+                and not callable(getattr(self.pose_prior, "nll", None)):
+            raise InputError("pose_prior must have an nll(theta) method (ghum_dr.losses.PosePrior).")
         return self
 
 
@@ -391,7 +407,9 @@ def _floats(d: dict) -> dict:
 
 
 def _config_for_report(config: FitConfig) -> FitConfig:
-    return dataclasses.replace(config, init_params=None, pose_prior=None)
+    prior = config.pose_prior
+    return dataclasses.replace(config, init_params=None,
+                               pose_prior=prior if isinstance(prior, str) else getattr(prior, "name", None))
 
 
 def _violations(params: Params) -> list:
@@ -479,7 +497,13 @@ class _Losses:
         return float(self.module.soft_iou(image, target))
 
     def pose_prior(self, skeleton, prior=None):
-        return prior if prior is not None else self.module.GaussianPosePrior(skeleton)
+        if prior is None or prior == "gaussian":
+            return self.module.GaussianPosePrior(skeleton)
+        if prior == "flow":
+            from ghum_dr.prior.kinematic import load_kinematic_prior
+
+            return self.module.FlowPosePrior(load_kinematic_prior(skeleton))
+        return prior
 
 
 def _part_renderer():
@@ -856,6 +880,7 @@ class _Layout:
     lower: np.ndarray            # joint limits
     upper: np.ndarray
     beta_bound: float
+    latent: object | None = None  # a KinematicPrior: free flow blocks are packed as latents z
 
     def __post_init__(self):
         n = len(self.theta_free)
@@ -881,6 +906,7 @@ class _Layout:
         if self.root_free:
             base_theta[:3] = 0.0
         self.base_theta = base_theta
+        self._init_latent()
         # Dr.Jit constants, built once (fresh numpy buffers per call would change kernel hashes)
         self._jit = {
             "base_theta": _jit_float(base_theta),
@@ -894,11 +920,35 @@ class _Layout:
         for name, sl in (("translation", self.sl_trans), ("beta_b", self.sl_beta_b),
                          ("beta_f", self.sl_beta_f)):
             self._jit["idx_" + name] = mi.UInt32(np.arange(sl.start, sl.stop, dtype=np.uint32))
+        for b, (dofs, slots) in self.latent_blocks.items():
+            where = np.zeros(n_dofs, np.uint32)
+            where[dofs] = np.arange(len(dofs), dtype=np.uint32)
+            active = np.zeros(n_dofs, bool)
+            active[dofs] = True
+            self._jit["z_" + b] = (mi.UInt32(slots.astype(np.uint32)), mi.UInt32(where), mi.Bool(active))
         dr.eval(self._jit)
+
+    def _init_latent(self):
+        """Flow blocks whose DOFs are all free hold latents z in their theta slots."""
+        self.latent_blocks = {}
+        if self.latent is None:
+            return
+        free = set(int(d) for d in self.theta_free)
+        for b, dofs in self.latent.dofs.items():
+            if set(int(d) for d in dofs) <= free:
+                self.latent_blocks[b] = (np.asarray(dofs), self.theta_map[dofs].astype(np.int64))
+                self.theta_active[dofs] = False
+
+    def latent_z(self, xf) -> list:
+        """[(block, TensorXf (1, D) latents)] gathered from the packed ``xf``."""
+        return [(b, mi.TensorXf(dr.gather(mi.Float, xf, self._jit["z_" + b][0], mode=dr.ReduceMode.Direct),
+                                (1, len(dofs)))) for b, (dofs, _) in self.latent_blocks.items()]
 
     def x0(self) -> np.ndarray:
         x = np.zeros(self.size)
         x[self.sl_theta] = self.base.theta[0, self.theta_free]
+        for b, (_, slots) in self.latent_blocks.items():
+            x[slots] = self.latent.encode(self.base.theta[:1], b)[0]
         if self.trans_free:
             x[self.sl_trans] = self.base.translation[0]
         if self.beta_b_free:
@@ -911,6 +961,8 @@ class _Layout:
         lo = np.full(self.size, -np.inf)
         hi = np.full(self.size, np.inf)
         lo[self.sl_theta], hi[self.sl_theta] = self.lower[self.theta_free], self.upper[self.theta_free]
+        for _, slots in self.latent_blocks.values():
+            lo[slots], hi[slots] = -LATENT_BOUND, LATENT_BOUND
         for sl in (self.sl_beta_b, self.sl_beta_f):
             lo[sl], hi[sl] = -self.beta_bound, self.beta_bound
         return lo, hi
@@ -922,12 +974,16 @@ class _Layout:
         lr[self.sl_trans] = rates["translation"]
         lr[self.sl_beta_b] = rates["latent"]
         lr[self.sl_beta_f] = rates["latent"]
+        for _, slots in self.latent_blocks.values():
+            lr[slots] = rates["latent"]
         return lr
 
     def params(self, x: np.ndarray) -> Params:
         """numpy Params (float64) for the packed vector x."""
         p = self.base.numpy()
         p.theta[0, self.theta_free] = x[self.sl_theta]
+        for b, (dofs, slots) in self.latent_blocks.items():
+            p.theta[0, dofs] = self.latent.decode(x[slots], b)[0]
         if self.root_free:
             p.theta[0, :3] = _euler_xyz(self.R_ref @ _rodrigues_np(x[self.sl_root]))
         if self.trans_free:
@@ -946,6 +1002,10 @@ class _Layout:
         if len(self.theta_free):
             theta = theta + dr.gather(mi.Float, xf, jit["theta_map"], jit["theta_active"],
                                       mode=dr.ReduceMode.Direct)
+        for b, z in self.latent_z(xf):
+            _, where, active = jit["z_" + b]
+            angles = self.latent.decode_dr(z, b).array
+            theta = theta + dr.gather(mi.Float, angles, where, active, mode=dr.ReduceMode.Direct)
         if self.root_free:
             k = self.sl_root.start
             w = [dr.gather(mi.Float, xf, mi.UInt32(k + i)) for i in range(3)]
@@ -1097,7 +1157,7 @@ class _Objective:
             parts["joint_limits"] = c.w_joint_limits * self.losses.joint_limits(
                 p.theta, self.lower, self.upper)
         if "pose_prior" in terms:
-            parts["pose_prior"] = c.w_pose_prior * self.prior.nll(p.theta)
+            parts["pose_prior"] = c.w_pose_prior * self._pose_prior(layout, xf, p.theta)
         if "latent" in terms and layout.beta_b_free:
             parts["latent"] = c.w_latent * self.losses.latent(p.beta_b)
         if "expression" in terms and layout.beta_f_free:
@@ -1113,6 +1173,23 @@ class _Objective:
         values = {k: float(dr.detach(v).numpy().ravel()[0]) for k, v in parts.items()}
         self.evaluations += 1
         return float(sum(values.values())), g, values
+
+    def _pose_prior(self, layout, xf, theta):
+        """prior.nll(theta), or with latent blocks 0.5 |z|^2 + the ambient Gaussian."""
+        if not layout.latent_blocks:
+            return self.prior.nll(theta)
+        total = layout.latent.ambient_nll(theta)
+        for _, z in layout.latent_z(xf):
+            total = total + 0.5 * dr.sum(dr.square(z.array))
+        return total
+
+    def latent_prior(self):
+        """The KinematicPrior to optimise in, when the config asks for latent fitting."""
+        kinematic = getattr(self.prior, "kinematic", None)
+        use = self.config.pose_latent if self.config.pose_latent is not None else kinematic is not None
+        if use and kinematic is None:
+            raise InputError("pose_latent=True needs a flow pose prior (pose_prior='flow').")
+        return kinematic if use else None
 
     def _keypoint_term(self, out, torso_only: bool):
         cfg = self.config
@@ -1410,6 +1487,7 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
     s = model.skeleton
     lower, upper = model.joint_limits
     obs = _observations(views, kpm)
+    latent = objective.latent_prior()
 
     has_hand = {g: any(k in v.keypoints and v.keypoints[k][1].max() > 0 for v in views)
                 for k, g in _HAND_SETS.items()}
@@ -1456,7 +1534,8 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
                          trans_free=True,
                          beta_b_free=stage in ("shape", "full") and config.fit_shape,
                          beta_f_free=stage in ("shape", "full") and fit_face,
-                         lower=lower, upper=upper, beta_bound=config.beta_bound)
+                         lower=lower, upper=upper, beta_bound=config.beta_bound,
+                         latent=latent)
         bar = bar_cls(total=budget, desc=f"fit {init}/{stage}", leave=False) if bar_cls else None
         record = _Recorder(history, init, stage, bar)
         t0 = time.perf_counter()
@@ -1497,7 +1576,7 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
     full_terms = objective.default_terms("full")
     t0 = time.perf_counter()
     for name, p in results.items():
-        layout = _full_layout(model, p, full_groups, config, fit_face, lower, upper)
+        layout = _full_layout(model, p, full_groups, config, fit_face, lower, upper, latent)
         f, _, values = objective(layout, layout.x0(), full_terms, seed0 + 7, grad=False)
         scores[name] = {"before_full": f}
     timings["scoring"] = time.perf_counter() - t0
@@ -1507,7 +1586,7 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
         p, _ = run_stage(name, "full", results[name], full_groups, full_terms,
                          config.full_iterations, seed0 + 1000 * k + 4)
         results[name] = p
-        layout = _full_layout(model, p, full_groups, config, fit_face, lower, upper)
+        layout = _full_layout(model, p, full_groups, config, fit_face, lower, upper, latent)
         f, _, values = objective(layout, layout.x0(), full_terms, seed0 + 11, grad=False)
         scores[name]["final"] = f
         scores[name]["final_terms"] = values
@@ -1517,7 +1596,7 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
     t_fit = time.perf_counter()
 
     # ---- final evaluation
-    layout = _full_layout(model, params, full_groups, config, fit_face, lower, upper)
+    layout = _full_layout(model, params, full_groups, config, fit_face, lower, upper, latent)
     terms_all = full_terms | ({"keypoints"} if objective.has_keypoints else set())
     _, _, weighted = objective(layout, layout.x0(), terms_all, seed0 + 11, grad=False)
     weights = {"silhouette": config.w_silhouette, "parts": config.w_parts,
@@ -1553,10 +1632,11 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
                      view_keypoints=[v.keypoints_full for v in views])
 
 
-def _full_layout(model, params, groups, config, fit_face, lower, upper) -> _Layout:
+def _full_layout(model, params, groups, config, fit_face, lower, upper, latent=None) -> _Layout:
     return _Layout(base=params.numpy(), theta_free=_free_theta(model, groups), root_free=True,
                    R_ref=_root_rotation(params), trans_free=True, beta_b_free=config.fit_shape,
-                   beta_f_free=fit_face, lower=lower, upper=upper, beta_bound=config.beta_bound)
+                   beta_f_free=fit_face, lower=lower, upper=upper, beta_bound=config.beta_bound,
+                   latent=latent)
 
 
 def _tqdm():

@@ -1,8 +1,8 @@
 """Pose and shape regularisers: joint-limit penalty, latent norm, and pose priors.
 
-Pose priors share the :class:`PosePrior` interface (``nll(theta) -> mi.Float``, ``name``);
-:class:`GaussianPosePrior` is the stand-in that the normalizing-flow prior (``ghum_dr.prior``)
-replaces behind the same interface. All functions take Dr.Jit ``TensorXf`` (B, D) inputs,
+Pose priors share the :class:`PosePrior` interface (``nll(theta) -> mi.Float``, ``name``):
+:class:`GaussianPosePrior` (independent Gaussians per DOF) and :class:`FlowPosePrior` (the
+normalizing-flow kinematic prior of ``ghum_dr.prior``). All functions take Dr.Jit ``TensorXf`` (B, D) inputs,
 sum over the batch (each body's gradient is independent of B) and return a width-1
 ``mi.Float``.
 """
@@ -117,3 +117,29 @@ class GaussianPosePrior:
             self._cache[b] = _tiled(0.5 * self.weight / self.std ** 2, b)
         x = theta.array
         return dr.sum(self._cache[b] * x * x)
+
+
+class FlowPosePrior:
+    """The normalizing-flow kinematic prior (``ghum_dr.prior``) behind the PosePrior interface.
+
+    kinematic: a :class:`ghum_dr.prior.KinematicPrior` (default: the shipped flows, via
+    ``ghum_dr.prior.load_kinematic_prior``). ``nll(theta TensorXf (B, 121))`` = the body and
+    hand flows' negative log-densities (nats, from the 48 body + 2 x 25 hand angles) plus the
+    ambient Gaussian over face and fixed body angles; the root rotation gets no prior. For
+    latent-space fitting, ``kinematic`` also gives ``decode_dr`` / ``encode``.
+    """
+
+    def __init__(self, kinematic=None):
+        if kinematic is None:
+            from ghum_dr.prior.kinematic import load_kinematic_prior
+
+            kinematic = load_kinematic_prior()
+        self.kinematic = kinematic
+        self.n_dofs = int(kinematic.skeleton.n_dofs)
+        self.name = kinematic.name
+
+    def nll(self, theta) -> "mi.Float":
+        b, d = _rows(theta, "theta")
+        if d != self.n_dofs:
+            raise ValueError(f"theta has {d} DOFs; the prior was built for {self.n_dofs}.")
+        return self.kinematic.nll(theta)
