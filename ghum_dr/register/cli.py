@@ -1,0 +1,198 @@
+"""The ``ghum-dr register`` subcommand: register GHUM / GHUML to scans.
+
+    ghum-dr register SCAN [SCAN ...] [--kind body|head|hand_l|hand_r] [--model ghum|ghuml]
+                     [--units m|cm|mm|auto] [--landmarks L.json] --out DIR
+    ghum-dr register --world DIR [--split test] [--kinds body ...] [--limit N] --out DIR
+
+Single scans (PLY/OBJ mesh or point cloud) write ``<out>/<scan stem>/``; ``--world`` runs
+over a scan-world dataset (``ghum_dr.world``), writes ``<out>/<item id>/`` per item with
+metrics against the world's ground truth, and keeps ``<out>/manifest.json`` up to date. Items
+whose ``registration.npz`` and ``metrics.json`` exist and are newer than the scan are
+skipped (resumable; a regenerated world item is registered again); ``--limit``
+bounds the number registered in one call (chunks under a time budget).
+
+Coloured scans (bodies and close-ups) get landmarks detected on Mitsuba renders (MediaPipe,
+:mod:`ghum_dr.register.landmarks`; ``--no-detect`` turns it off); scans without colour are
+registered by ICP alone, or with supplied landmarks. Landmarks JSON (optional, metres): ``{"joints": {"wrist_l": [x, y, z], ...},
+"surface": {"<model landmark name>": [x, y, z], ...}}``.
+
+Wiring (in ``ghum_dr/cli.py``): ``add_register_command(commands)`` and
+``run_register_command(args)`` for ``args.command == "register"``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HELP = "register the template to scans (ICP + ACAP), single files or a scan world"
+# A registration whose scan still sits this far from the mesh did not find a person.
+NOT_A_PERSON_CHAMFER_MM = 25.0
+NOT_A_PERSON_OUTLIERS = 0.3
+
+
+def add_register_command(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("register", help=HELP, description=__doc__.split("\n\n")[0])
+    p.add_argument("scans", nargs="*", type=Path, metavar="SCAN", help="scan files (PLY/OBJ)")
+    p.add_argument("--world", type=Path, default=None, help="scan-world dataset folder (batch mode)")
+    p.add_argument("--split", default=None, choices=("train", "val", "test"), help="world split (default all)")
+    p.add_argument("--kinds", nargs="+", default=["body", "head", "hand_l", "hand_r"],
+                   choices=("body", "head", "hand_l", "hand_r"), help="world item kinds")
+    p.add_argument("--limit", type=int, default=None, help="register at most N world items this call")
+    p.add_argument("--kind", default="body", choices=("body", "head", "hand_l", "hand_r"),
+                   help="what the scan files show (default body)")
+    p.add_argument("--model", default="ghum", choices=("ghum", "ghuml"))
+    p.add_argument("--units", default="m", choices=("m", "dm", "cm", "mm", "auto"))
+    p.add_argument("--landmarks", type=Path, default=None, metavar="L.json",
+                   help="3D landmarks to use instead of detecting them")
+    p.add_argument("--no-detect", action="store_true",
+                   help="do not detect landmarks on renders (ICP only, or --landmarks)")
+    p.add_argument("--views", type=int, default=8, help="landmark renders per sphere radius (3 radii)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def run_register_command(args) -> int:
+    import ghum_dr
+    from ghum_dr.register.scan import ScanError
+
+    if not args.scans and args.world is None:
+        print("ghum-dr register: give SCAN files or --world DIR.", file=sys.stderr)
+        return 2
+    model = ghum_dr.load(args.model)
+    try:
+        if args.world is not None:
+            return _run_world(args, model)
+        landmarks = load_landmarks(args.landmarks, model) if args.landmarks else None
+        for path in args.scans:
+            _register_file(path, args, model, landmarks)
+    except (ScanError, NotAPersonError) as exc:
+        print(f"ghum-dr register: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+class NotAPersonError(ValueError):
+    """The registered template does not explain the scan."""
+
+
+def check_person(metrics: dict, what: str) -> None:
+    chamfer, outliers = metrics["all"]["chamfer_mm"], metrics["outlier_fraction"]
+    if chamfer is None or chamfer > NOT_A_PERSON_CHAMFER_MM or outliers > NOT_A_PERSON_OUTLIERS:
+        raise NotAPersonError(
+            f"{what}: the registered body does not match the scan (Chamfer {chamfer} mm, "
+            f"{100 * outliers:.0f}% of scan points > 5 cm from it). Is it a person (of kind "
+            f"given by --kind), upright with Y up, in the given units?")
+
+
+def load_landmarks(path, model):
+    """Read a landmarks JSON into :class:`ghum_dr.register.Landmarks`."""
+    import numpy as np
+
+    from ghum_dr.register.register import Landmarks
+    from ghum_dr.register.scan import ScanError
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ScanError(f"Cannot read landmarks {path}: {exc}") from exc
+    out = Landmarks()
+    for name, xyz in data.get("joints", {}).items():
+        out.joints.append((model.skeleton.index(name), np.asarray(xyz, float)))
+    for name, xyz in data.get("surface", {}).items():
+        if name not in model.landmarks:
+            raise ScanError(f"{path}: unknown surface landmark {name!r}; known: {sorted(model.landmarks)}")
+        tri, bary = model.landmarks[name]
+        out.surface.append((tri, bary, np.asarray(xyz, float)))
+    return out
+
+
+def detect_landmarks(scan, args, model, out_dir, kind):
+    """Landmark capture for a coloured scan of ``kind``: writes landmarks.json/.png; returns
+    Landmarks, or None (with the reason printed) when they cannot be detected."""
+    from ghum_dr.register.landmarks import NoLandmarksError, capture_landmarks, landmark_picture
+
+    if args.no_detect:
+        return None
+    try:
+        found, extras = capture_landmarks(scan, views_per_radius=args.views, keep_images=True, kind=kind)
+    except NoLandmarksError as exc:
+        print(f"  landmarks: {exc} Registering with ICP only.", file=sys.stderr)
+        return None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    found.save(out_dir / "landmarks.json")
+    landmark_picture(out_dir / "landmarks.png", scan, found, extras)
+    return found.for_model(model)
+
+
+def _register_file(path, args, model, landmarks):
+    from ghum_dr.register import register_scan, save_registration
+    from ghum_dr.register.scan import load_scan, prepare_scan
+
+    start = time.perf_counter()
+    scan = load_scan(path)
+    clean, _ = prepare_scan(scan, kind=args.kind, units=args.units)
+    if landmarks is None:
+        landmarks = detect_landmarks(clean, args, model, args.out / Path(path).stem, args.kind)
+    reg = register_scan(clean, model, kind=args.kind, landmarks=landmarks)
+    metrics = save_registration(args.out / Path(path).stem, reg, model, clean.points,
+                                extra={"scan": str(path)})
+    check_person(metrics, str(path))
+    if not args.quiet:
+        print(f"{path}: ICP {metrics['all']['icp_mm']:.2f} mm, Chamfer {metrics['all']['chamfer_mm']:.2f} mm, "
+              f"{time.perf_counter() - start:.0f} s -> {args.out / Path(path).stem}")
+
+
+def _run_world(args, model) -> int:
+    from tqdm import tqdm
+
+    from ghum_dr.io import atomic_path, commit
+    from ghum_dr.register import Scan, register_scan, save_registration
+    from ghum_dr.world import World
+
+    world = World.open(args.world)
+    items = [i for i in world.items_in(split=args.split) if i.kind in args.kinds]
+    manifest_path = args.out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {
+        "format": "ghum_dr.registrations/1", "world": str(args.world), "model": model.name, "items": {}}
+    current = {i.id for i in world.items}
+    manifest["items"] = {k: v for k, v in manifest["items"].items() if k in current}
+    todo = [i for i in items if not _done(args.out / i.id, i.scan_path)]
+    if args.limit is not None:
+        todo = todo[:args.limit]
+    for item in tqdm(todo, disable=args.quiet, desc=f"register {model.name}"):
+        start = time.perf_counter()
+        s = item.load_scan()
+        truth = item.load_truth()
+        truth_vertices = truth.ghum_vertices if model.name == "ghum" else truth.ghuml_vertices
+        scan = Scan(s.points, s.normals, s.colors, s.faces)
+        landmarks = detect_landmarks(scan, args, model, args.out / item.id, item.kind)
+        reg = register_scan(scan, model, kind=item.kind, landmarks=landmarks)
+        metrics = save_registration(args.out / item.id, reg, model, s.points, truth_vertices,
+                                    extra={"item": item.id, "subject": item.subject, "kind": item.kind,
+                                           "pose_kind": item.pose_kind, "split": item.split,
+                                           "n_landmarks": 0 if landmarks is None else len(landmarks)})
+        region = "all" if item.kind == "body" else item.kind
+        manifest["items"][item.id] = {"subject": item.subject, "kind": item.kind, "pose_kind": item.pose_kind,
+                                      "split": item.split, "seconds": round(time.perf_counter() - start, 1),
+                                      "region": region, "icp_mm": metrics[region]["icp_mm"],
+                                      "vertex_mm": metrics[region].get("vertex_mm"),
+                                      "n_landmarks": 0 if landmarks is None else len(landmarks)}
+        path, tmp = atomic_path(manifest_path)
+        tmp.write_text(json.dumps(manifest, indent=1))
+        commit(tmp, path)
+    left = sum(not _done(args.out / i.id, i.scan_path) for i in items)
+    if not args.quiet:
+        print(f"{len(items) - left}/{len(items)} items registered in {args.out} ({left} left)")
+    return 0
+
+
+def _done(folder: Path, scan_path: Path | None = None) -> bool:
+    """Registered, and not older than the scan (a regenerated world is registered again)."""
+    files = [folder / "registration.npz", folder / "metrics.json"]
+    if not all(f.is_file() for f in files):
+        return False
+    return scan_path is None or not Path(scan_path).is_file() or files[0].stat().st_mtime >= Path(scan_path).stat().st_mtime

@@ -1,0 +1,67 @@
+"""Writing a registration: ``registration.npz``, ``metrics.json``, mesh and error heatmap."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ghum_dr.io import atomic_path, commit, write_mesh
+from ghum_dr.register.metrics import registration_metrics, scan_distance_per_vertex, vertex_errors
+
+
+def save_registration(out_dir, registration, model, scan_points, truth_vertices=None,
+                      extra: dict | None = None) -> dict:
+    """Write the contract's files into ``out_dir``; returns the metrics dict.
+
+    registration.npz (vertices, theta, translation, rest_vertices, model, ...),
+    metrics.json (per-region ICP / Chamfer / vertex error in mm, timings, history),
+    registered.ply (posed mesh) and heatmap.png (per-vertex error: against the ground
+    truth when given, else distance to the nearest scan point; front and back views).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = registration_metrics(model, registration.vertices, scan_points, truth_vertices)
+    if truth_vertices is not None:
+        error, label = vertex_errors(registration.vertices, truth_vertices), "vertex error vs truth (mm)"
+    else:
+        error, label = scan_distance_per_vertex(registration.vertices, scan_points), "distance to scan (mm)"
+    heatmap_png(out / "heatmap.png", registration.vertices, error, label)
+    write_mesh(out / "registered.ply", registration.vertices, model.faces)
+    registration.save(out / "registration.npz")
+    report = {"format": "ghum_dr.registration/1", "model": registration.model, "metrics": metrics,
+              "report": registration.report, "history": registration.history, **(extra or {})}
+    path, tmp = atomic_path(out / "metrics.json")
+    tmp.write_text(json.dumps(report, indent=1, default=_jsonable))
+    commit(tmp, path)
+    return metrics
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(value)}")
+
+
+def heatmap_png(path, vertices: np.ndarray, error_mm: np.ndarray, label: str, vmax: float | None = None) -> str:
+    """Front and back point renderings of ``vertices`` coloured by ``error_mm`` (PNG)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    vmax = vmax or max(float(np.percentile(error_mm, 98)), 1e-3)
+    fig, axes = plt.subplots(1, 2, figsize=(8, 6), dpi=100)
+    for ax, sign, title in zip(axes, (1, -1), ("front", "back")):
+        order = np.argsort(sign * vertices[:, 2])          # painter's order: far points first
+        sc = ax.scatter(sign * vertices[order, 0], vertices[order, 1], c=error_mm[order], s=1.5,
+                        cmap="inferno", vmin=0, vmax=vmax, linewidths=0)
+        ax.set_aspect("equal")
+        ax.set_title(title)
+        ax.axis("off")
+    fig.colorbar(sc, ax=axes, label=label, shrink=0.8)
+    path, tmp = atomic_path(path)
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return commit(tmp, path)

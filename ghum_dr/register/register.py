@@ -1,0 +1,530 @@
+"""Articulated ACAP registration of a template to a scan (supplementary eqs. 1-3, 1.2).
+
+    min_{A, b, theta}  E_d(X*(X-bar, theta), Y, L) + E_s(X-bar(A, b))
+
+Three stages, all Gauss-Newton / Levenberg-Marquardt on closed-form Jacobians (numpy +
+scipy.sparse), closest points re-computed from spatial indices at every outer iteration:
+
+1. **Initial alignment**: root yaw (4 starts for a body, unless landmarks fix it) and
+   translation, rigid LM on the ICP terms; the start with the lowest cost wins.
+2. **Parametric fit**: pose theta (joint limits by projection), translation and body shape
+   beta_b of the model's own shape space, LM on ICP + landmark terms and a weak pose prior.
+   Its rest shape is the ACAP reference ``x0`` below.
+3. **Free-form ACAP**: per-vertex affine maps (A_i, b_i) and rest vertices X-bar under the
+   ACAP energy (:mod:`ghum_dr.register.acap`), alternated with pose updates; the data
+   weight is annealed upwards so the deformation starts stiff.
+
+Data terms (eq. 2): point-to-plane residuals ``n . (B_i(X*) - Y_i)`` from scan points to
+their closest points on the posed mesh (n: mesh normal there), plus the reverse direction
+(template vertices to their nearest scan point, scan normal) which keeps unscanned-looking
+regions such as fingers from being ignored; both gated by distance (annealed) and normal
+agreement, with Geman-McClure reweighting. Landmarks: surface points (triangle +
+barycentric, 3D target) and joints (joint index, 3D target: eq. 3 with the posed joint
+centres). Posed-scan registration (supp. 1.2) passes ``rest_prior`` — an L2 pull of X-bar
+towards the subject's rest shape, which is then also the ACAP reference.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+
+from ghum_dr.register.acap import ACAP, mesh_edges
+from ghum_dr.register.articulation import Articulation, Posed
+from ghum_dr.register.closest import MeshIndex, vertex_normals
+from ghum_dr.register.scan import Scan, prepare_scan
+
+REGIONS = ("body", "head", "hand_l", "hand_r")
+
+
+@dataclasses.dataclass
+class Landmarks:
+    """3D landmark targets (metres). surface: list of (triangle id, barycentric (3,), target
+    (3,)) on the template's triangles; joints: list of (joint index, target (3,)) or
+    (joint a, target, joint b, fraction): the point ``fraction`` of the way from a to b."""
+
+    surface: list = dataclasses.field(default_factory=list)
+    joints: list = dataclasses.field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.surface) + len(self.joints)
+
+
+@dataclasses.dataclass
+class RegisterConfig:
+    """Solver settings. Distances in metres; weights relative (see module docstring)."""
+
+    sample_points: int = 20000        # scan points per ICP iteration (all points in the last one)
+    init_iterations: int = 4          # rigid LM iterations per start
+    param_iterations: int = 12        # stage 2 LM iterations
+    acap_rounds: int = 4              # stage 3 (shape solve + pose update) rounds
+    gate_start: float = 0.10          # correspondence distance gate, annealed to gate_end
+    gate_end: float = 0.02
+    robust_scale: float = 0.005       # Geman-McClure scale of ICP residuals (at least gate / 3)
+    normal_agreement: float = 0.3     # min cos between scan and mesh normals (after stage 1)
+    reverse_weight: float = 0.5       # template-to-scan term relative to scan-to-template
+    landmark_weight: float = 1e-3     # per landmark (m^2), relative to the mean ICP residual^2;
+                                      # annealed with (gate / gate_start)^2, x landmark_late in stage 3
+    landmark_late: float = 0.01
+    pose_prior: float = 1e-8          # weak L2 on theta, rad^-2 (relative to the mean ICP residual^2, m^2)
+    shape_prior: float = 1e-8         # L2 on beta_b (same scale)
+    acap_weights: tuple = (1.0, 1.0, 1.0)   # (eq. 4, eq. 5, eq. 6) before scaling by edge length
+    acap_stiffness: tuple = (1.0, 0.1, 0.02, 0.01)  # ACAP weight per round (annealed)
+    rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class Registration:
+    """Result: vertices (V, 3) posed registered mesh; rest_vertices (V, 3) X-bar; theta
+    (n_dofs,); translation (3,); beta_b the stage-2 shape; affine (V, 3, 3) the A_i;
+    model name; history list of per-stage costs; report dict (timings, scan report)."""
+
+    vertices: np.ndarray
+    rest_vertices: np.ndarray
+    theta: np.ndarray
+    translation: np.ndarray
+    beta_b: np.ndarray
+    affine: np.ndarray
+    model: str
+    history: list
+    report: dict
+
+    def save(self, path) -> str:
+        """Write ``registration.npz`` (atomic) with the contract's fields."""
+        from ghum_dr.io import atomic_path, commit
+
+        path, tmp = atomic_path(path)
+        with open(tmp, "wb") as f:
+            np.savez(f, vertices=self.vertices, rest_vertices=self.rest_vertices, theta=self.theta,
+                     translation=self.translation, beta_b=self.beta_b, affine=self.affine.astype(np.float32),
+                     model=np.array(self.model))
+        return commit(tmp, path)
+
+
+class _Problem:
+    """Shared state of one registration: model tables, scan indices, correspondences."""
+
+    def __init__(self, model, scan: Scan, kind: str, landmarks: Landmarks | None, config: RegisterConfig):
+        self.model, self.config, self.kind = model, config, kind
+        self.art = Articulation(model)
+        self.faces = np.asarray(model.faces, np.int64)
+        self.index = MeshIndex(self.faces, model.n_vertices)
+        self.scan = scan
+        self.scan_tree = cKDTree(scan.points)
+        self.landmarks = landmarks or Landmarks()
+        self.rng = np.random.default_rng(config.seed)
+        self.n_dofs = model.skeleton.n_dofs
+        self.lower, self.upper = model.joint_limits
+        # regions a close-up does not see keep the template's reverse term off
+        self.region = _region_mask(model, kind)
+        self.landmark_scale = config.landmark_weight   # current landmark weight (annealed)
+
+    def sample(self, n: int | None) -> np.ndarray:
+        N = len(self.scan.points)
+        if n is None or n >= N:
+            return np.arange(N)
+        return self.rng.choice(N, n, replace=False)
+
+    # -- correspondences -> linear residual models --------------------------------------
+    def icp_rows(self, posed: Posed, ids: np.ndarray, gate: float, use_normals: bool):
+        """Residual rows of both ICP directions at the current pose.
+
+        Returns (vertex ids (R, 3), bary (R, 3), normal (R, 3), target (R, 3), weight (R,)):
+        residual_r = normal_r . (sum_c bary_rc X*[vid_rc] - target_r).
+        """
+        c = self.config
+        y, ny = self.scan.points[ids], self.scan.normals[ids]
+        hits = self.index.query(y, posed.vertices)
+        ok = hits.distance < gate
+        if use_normals:
+            ok &= (hits.normals * ny).sum(1) > c.normal_agreement
+        fwd = (self.faces[hits.triangles[ok]], hits.bary[ok], hits.normals[ok], y[ok])
+        w_fwd = np.full(ok.sum(), 1.0 / max(len(ids), 1))
+        # reverse: template vertices (of the scanned region) to their nearest scan point
+        verts = np.flatnonzero(self.region)
+        dist, nn = self.scan_tree.query(posed.vertices[verts])
+        normals = vertex_normals(posed.vertices, self.faces)[verts]
+        ok_r = dist < gate
+        if use_normals:
+            ok_r &= (normals * self.scan.normals[nn]).sum(1) > c.normal_agreement
+        v = verts[ok_r]
+        rev = (np.stack([v, v, v], 1), np.tile([1.0, 0.0, 0.0], (len(v), 1)), self.scan.normals[nn[ok_r]],
+               self.scan.points[nn[ok_r]])
+        w_rev = np.full(len(v), c.reverse_weight / max(len(verts), 1))
+        rows = tuple(np.concatenate([a, b]) for a, b in zip(fwd, rev))
+        weight = np.concatenate([w_fwd, w_rev])
+        residual = self.icp_residuals(posed.vertices, rows)
+        weight = weight * _geman_mcclure(residual, max(c.robust_scale, gate / 3))
+        return rows + (weight,)
+
+    @staticmethod
+    def icp_residuals(vertices, rows):
+        vid, bary, normal, target = rows[:4]
+        x = np.einsum("rc,rcd->rd", bary, vertices[vid])
+        return ((x - target) * normal).sum(1)
+
+    def landmark_residuals(self, posed: Posed) -> np.ndarray:
+        out = [np.einsum("c,cd->d", b, posed.vertices[self.faces[t]]) - y for t, b, y in self.landmarks.surface]
+        out += [_joint_point(posed.joints, entry) - entry[1] for entry in self.landmarks.joints]
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def cost(self, posed: Posed, rows, theta, beta=None) -> float:
+        c = self.config
+        r = self.icp_residuals(posed.vertices, rows)
+        total = float(np.sum(rows[4] * r ** 2))
+        total += self.landmark_scale * _icp_scale(rows) * float(np.sum(self.landmark_residuals(posed) ** 2))
+        total += c.pose_prior * _icp_scale(rows) * float(np.sum(theta[self._prior_dofs()] ** 2))
+        if beta is not None:
+            total += c.shape_prior * _icp_scale(rows) * float(np.sum(beta ** 2))
+        return total
+
+    def _prior_dofs(self) -> np.ndarray:
+        return np.flatnonzero(self.model.skeleton.dof_joint != 0)
+
+
+def _joint_point(joints, entry):
+    """Position of a joint landmark entry (see :class:`Landmarks`) on posed joints (J, 3)."""
+    if len(entry) == 2:
+        return joints[entry[0]]
+    a, _, b, f = entry
+    return (1 - f) * joints[a] + f * joints[b]
+
+
+def _icp_scale(rows) -> float:
+    """Total ICP weight: priors and landmarks are expressed relative to it."""
+    return float(np.sum(rows[4])) + 1e-12
+
+
+def _geman_mcclure(r, scale):
+    return 1.0 / (1.0 + (r / scale) ** 2) ** 2
+
+
+def _region_mask(model, kind: str) -> np.ndarray:
+    """Template vertices a scan of ``kind`` shows (for the template-to-scan term)."""
+    if kind == "body":
+        return np.ones(model.n_vertices, bool)
+    if kind == "head":
+        part = np.array(model.part_names)[model.part_labels]
+        return np.isin(part, ["head", "neck"]) | model.face_mask
+    return model.hand_l_mask if kind == "hand_l" else model.hand_r_mask
+
+
+# ---------------------------------------------------------------------------------------
+# Pose / shape-space Levenberg-Marquardt (stages 1 and 2)
+# ---------------------------------------------------------------------------------------
+def _pose_system(prob: _Problem, rest, posed: Posed, rows, free: np.ndarray, beta, shape_basis=None):
+    """Normal equations (H, g) over [theta, translation][free] (+ beta_b if shape_basis)."""
+    c = prob.config
+    vid, bary, normal = rows[:3]
+    weight = rows[4]
+    used = np.unique(vid)
+    lookup = np.full(len(rest), -1)
+    lookup[used] = np.arange(len(used))
+    Jv = prob.art.jacobian(posed, rest, used)[:, :, free]                  # (U, 3, P)
+    if shape_basis is not None:
+        Jv = np.concatenate([Jv, _shape_jacobian(prob, posed, shape_basis)[used]], axis=2)
+    Jrow = np.einsum("rc,rd,rcdp->rp", bary, normal, Jv[lookup[vid]])     # (R, P)
+    r = prob.icp_residuals(posed.vertices, rows)
+    H = Jrow.T @ (weight[:, None] * Jrow)
+    g = Jrow.T @ (weight * r)
+    scale = _icp_scale(rows)
+    lr = prob.landmark_residuals(posed)
+    if len(lr):
+        Jl = _landmark_jacobian(prob, posed, rest, free, shape_basis)
+        H += prob.landmark_scale * scale * Jl.T @ Jl
+        g += prob.landmark_scale * scale * Jl.T @ lr
+    # weak L2 prior on the non-root angles, and on beta_b
+    n_pose = len(free)
+    prior = np.zeros(H.shape[0])
+    prior[:n_pose][np.isin(free, prob._prior_dofs())] = c.pose_prior * scale
+    current = np.concatenate([posed.theta, posed.translation])[free]
+    if shape_basis is not None:
+        prior[n_pose:] = c.shape_prior * scale
+        current = np.concatenate([current, beta])
+    return H + np.diag(prior), g + prior * current
+
+
+def _shape_jacobian(prob: _Problem, posed: Posed, basis: np.ndarray) -> np.ndarray:
+    """(V, 3, K) d posed vertices / d beta_b: posing is affine in the rest shape at a fixed
+    pose (joint centres included), so each column is pose(S_k) - pose(0) exactly."""
+    zero = np.zeros(3)
+    base = prob.art.pose(np.zeros_like(posed.vertices), posed.theta, zero).vertices
+    cols = [prob.art.pose(basis[k], posed.theta, zero).vertices - base for k in range(len(basis))]
+    return np.stack(cols, axis=2)
+
+
+def _landmark_jacobian(prob, posed, rest, free, shape_basis):
+    rows = []
+    if prob.landmarks.surface:
+        tris = np.array([t for t, _, _ in prob.landmarks.surface])
+        bary = np.array([b for _, b, _ in prob.landmarks.surface])
+        vid = prob.faces[tris]
+        Jv = prob.art.jacobian(posed, rest, vid.ravel()).reshape(len(tris), 3, 3, -1)[..., free]
+        if shape_basis is not None:
+            Js = _shape_jacobian(prob, posed, shape_basis)[vid]
+            Jv = np.concatenate([Jv, Js], axis=3)
+        rows.append(np.einsum("lc,lcdp->ldp", bary, Jv).reshape(-1, Jv.shape[-1]))
+    if prob.landmarks.joints:
+        J = len(posed.joints)
+        mix = np.zeros((len(prob.landmarks.joints), J))   # landmark = mix @ joints
+        for i, entry in enumerate(prob.landmarks.joints):
+            mix[i] += _joint_point(np.eye(J), entry)
+        Jj = np.einsum("lj,jdp->ldp", mix, prob.art.joint_jacobian(posed)[..., free])
+        if shape_basis is not None:
+            zero = np.zeros(3)
+            base = prob.art.pose(np.zeros_like(rest), posed.theta, zero).joints
+            Js = np.stack([prob.art.pose(shape_basis[k], posed.theta, zero).joints - base
+                           for k in range(len(shape_basis))], axis=2)
+            Jj = np.concatenate([Jj, np.einsum("lj,jdk->ldk", mix, Js)], axis=2)
+        rows.append(Jj.reshape(-1, Jj.shape[-1]))
+    return np.concatenate(rows)
+
+
+def _lm_pose(prob: _Problem, rest_fn, theta, translation, beta, free, iterations, gate_fn,
+             use_normals, shape_basis=None, history=None, label=""):
+    """LM over theta[free] / translation (+ beta). ``rest_fn(beta)`` gives the rest shape."""
+    lam = 1e-3
+    n_free = len(free)
+    for it in range(iterations):
+        rest = rest_fn(beta)
+        posed = prob.art.pose(rest, theta, translation)
+        normals_on = use_normals(it) if callable(use_normals) else use_normals
+        gate = gate_fn(it)
+        if label == "param":
+            prob.landmark_scale = prob.config.landmark_weight * min(1.0, (gate / prob.config.gate_start) ** 2)
+        rows = prob.icp_rows(posed, prob.sample(prob.config.sample_points), gate, normals_on)
+        if len(rows[0]) < 10:
+            break
+        cost = prob.cost(posed, rows, theta, beta if shape_basis is not None else None)
+        H, g = _pose_system(prob, rest, posed, rows, free, beta, shape_basis)
+        for _ in range(6):
+            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12 * np.trace(H)), g)
+            t_new, tr_new, b_new = _apply(theta, translation, beta, free, step, n_free, prob)
+            new_posed = prob.art.pose(rest_fn(b_new), t_new, tr_new)
+            new_cost = prob.cost(new_posed, rows, t_new, b_new if shape_basis is not None else None)
+            if new_cost < cost:
+                theta, translation, beta, lam = t_new, tr_new, b_new, max(lam / 3, 1e-7)
+                break
+            lam *= 10
+        if history is not None:
+            history.append({"stage": label, "iteration": it, "cost": cost, "n_rows": int(len(rows[0]))})
+    return theta, translation, beta
+
+
+def _apply(theta, translation, beta, free, step, n_free, prob):
+    x = np.concatenate([theta, translation])
+    x[free] += step[:n_free]
+    t_new = np.clip(x[:prob.n_dofs], prob.lower, prob.upper)
+    b_new = beta + step[n_free:] if len(step) > n_free else beta
+    return t_new, x[prob.n_dofs:], b_new
+
+
+# ---------------------------------------------------------------------------------------
+# Free-form ACAP shape step (stage 3)
+# ---------------------------------------------------------------------------------------
+def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, stiffness: float,
+               rest_prior: np.ndarray | None) -> np.ndarray:
+    """One Gauss-Newton step on [A, X-bar] at a fixed pose: data (linear in X-bar through
+    the posing map), ACAP (eq. 6 linearised), optional L2 pull to ``rest_prior``."""
+    V = acap.n_vertices
+    M, o = prob.art.linear_map(posed)
+    vid, bary, normal, target, weight = rows
+    # residual r = sum_c bary_c n^T (M_c x_c + o_c) - n^T target
+    coef = np.einsum("rc,rd,rcde->rce", bary, normal, M[vid])              # (R, 3 corners, 3)
+    R = len(vid)
+    rr = np.repeat(np.arange(R), 9)
+    cc = 9 * V + (vid[:, :, None] * 3 + np.arange(3)).reshape(-1)
+    Jd = sp.csr_matrix((coef.reshape(-1), (rr, cc)), shape=(R, 12 * V))
+    _, x = acap.split(z)
+    r = prob.icp_residuals(posed.vertices, rows[:4])
+    scale = _icp_scale(rows)
+    W = sp.diags(weight / scale)
+    Ja = acap.jacobian(z)
+    ra = acap.residuals(z)
+    H = (Jd.T @ W @ Jd) + stiffness * (Ja.T @ Ja)
+    g = Jd.T @ (weight / scale * r) + stiffness * (Ja.T @ ra)
+    diag = np.full(12 * V, 1e-9)
+    if rest_prior is not None and prob.config.rest_prior > 0:
+        w = prob.config.rest_prior / V
+        diag[9 * V:] += w
+        g = g + np.concatenate([np.zeros(9 * V), w * (x - rest_prior).ravel()])
+    lr = prob.landmark_residuals(posed)
+    if prob.landmarks.surface:
+        # surface landmarks act on X-bar through the posing map like ICP rows
+        tris = np.array([t for t, _, _ in prob.landmarks.surface])
+        bl = np.array([b for _, b, _ in prob.landmarks.surface])
+        lv = prob.faces[tris]
+        coef_l = np.einsum("lc,lcde->ldce", bl, M[lv])                     # (L, 3 dims, 3 corners, 3)
+        L = len(tris)
+        rr = np.repeat(np.arange(3 * L), 9)
+        cc = 9 * V + np.broadcast_to((lv[:, None, :, None] * 3 + np.arange(3)), (L, 3, 3, 3)).reshape(-1)
+        Jl = sp.csr_matrix((coef_l.reshape(-1), (rr, cc)), shape=(3 * L, 12 * V))
+        wl = prob.landmark_scale
+        H = H + wl * (Jl.T @ Jl)
+        g = g + wl * (Jl.T @ lr[:3 * L])
+    H = (H + sp.diags(diag)).tocsc()
+    step = spla.spsolve(H, -g)
+    return z + step
+
+
+def _edge_length(vertices, edges) -> float:
+    return float(np.mean(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)))
+
+
+# ---------------------------------------------------------------------------------------
+def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | None = None,
+                  rest_prior: np.ndarray | None = None, config: RegisterConfig | None = None,
+                  units: str = "m", init: dict | None = None, progress: bool = False) -> Registration:
+    """Register ``model``'s template (GHUM or GHUML) to ``scan``.
+
+    kind: "body", "head", "hand_l" or "hand_r" (close-ups register only that region's
+    data; the rest follows the pose prior). landmarks: optional :class:`Landmarks`.
+    rest_prior: (V, 3) subject rest shape for posed scans (supp. 1.2; sets the ACAP
+    reference and an L2 pull of weight ``config.rest_prior``). init: optional dict with
+    "theta", "translation", "beta_b" to skip the yaw search. Returns a :class:`Registration`.
+    """
+    config = config or RegisterConfig()
+    start = time.perf_counter()
+    scan, scan_report = prepare_scan(scan, kind=kind, units=units)
+    prob = _Problem(model, scan, kind, landmarks, config)
+    basis = np.asarray(model.arrays["shape_basis"], np.float64).reshape(model.n_shape, -1, 3)
+    mean = np.asarray(model.rest_vertices, np.float64)
+    history: list = []
+    timings = {}
+    n_all = prob.n_dofs + 3
+
+    def rest_of(beta):
+        return mean + np.tensordot(beta, basis, axes=1)
+
+    # Stage 1: root orientation and translation
+    t0 = time.perf_counter()
+    if init is not None:
+        theta = np.asarray(init["theta"], float).copy()
+        translation = np.asarray(init["translation"], float).copy()
+        beta = np.asarray(init.get("beta_b", np.zeros(model.n_shape)), float).copy()
+    elif rest_prior is not None:
+        theta, translation, beta = _initial_alignment(prob, lambda b: rest_prior, np.zeros(model.n_shape), history)
+    else:
+        theta, translation, beta = _initial_alignment(prob, rest_of, np.zeros(model.n_shape), history)
+    timings["align_s"] = time.perf_counter() - t0
+
+    # Stage 2: pose (+ shape space) fit
+    t0 = time.perf_counter()
+    gates = np.geomspace(config.gate_start, config.gate_end, max(config.param_iterations, 1))
+    free = np.arange(n_all)
+    if rest_prior is None:
+        theta, translation, beta = _lm_pose(prob, rest_of, theta, translation, beta, free, config.param_iterations,
+                                            lambda it: gates[it], True, basis, history, "param")
+        x0 = rest_of(beta)
+    else:
+        x0 = np.asarray(rest_prior, np.float64)
+        theta, translation, beta = _lm_pose(prob, lambda b: x0, theta, translation, beta, free,
+                                            config.param_iterations, lambda it: gates[it], True, None, history, "param")
+    timings["param_s"] = time.perf_counter() - t0
+
+    # Stage 3: free-form ACAP rounds alternated with pose updates
+    t0 = time.perf_counter()
+    prob.landmark_scale = config.landmark_weight * config.landmark_late
+    edges = mesh_edges(model.quads)
+    ell2 = _edge_length(x0, edges) ** 2
+    w4, w5, w6 = config.acap_weights
+    acap = ACAP(x0, edges, weights=(w4 * ell2, w5, w6 * ell2))
+    z = ACAP.identity(x0)
+    A, rest = acap.split(z)
+    for k in range(config.acap_rounds):
+        stiffness = config.acap_stiffness[min(k, len(config.acap_stiffness) - 1)]
+        last = k == config.acap_rounds - 1
+        ids = prob.sample(None if last else config.sample_points)
+        posed = prob.art.pose(rest, theta, translation)
+        rows = prob.icp_rows(posed, ids, config.gate_end, True)
+        z = _acap_step(prob, acap, z, posed, rows, stiffness, rest_prior)
+        A, rest = acap.split(z)
+        history.append({"stage": "acap", "iteration": k, "stiffness": stiffness,
+                        "acap_energy": acap.energy(z), "n_rows": int(len(rows[0]))})
+        theta, translation, _ = _lm_pose(prob, lambda b: rest, theta, translation, beta, free, 2,
+                                         lambda it: config.gate_end, True, None, history, "acap_pose")
+    timings["acap_s"] = time.perf_counter() - t0
+    posed = prob.art.pose(rest, theta, translation)
+    timings["total_s"] = time.perf_counter() - start
+    return Registration(posed.vertices, rest.copy(), theta, translation, beta, A.copy(), model.name, history,
+                        {"timings": timings, "scan": scan_report, "kind": kind,
+                         "n_landmarks": len(prob.landmarks)})
+
+
+def _initial_alignment(prob: _Problem, rest_fn, beta, history):
+    """Root rotation and translation. With >= 4 landmarks: the rigid (Kabsch) alignment of
+    the rest-pose landmarks to the targets; otherwise 4 root yaw starts (0, 90, 180, -90
+    degrees). Each start is refined by rigid LM; the lowest truncated Chamfer wins."""
+    from scipy.spatial.transform import Rotation
+
+    c = prob.config
+    s = prob.model.skeleton
+    root_dofs = np.flatnonzero(s.dof_joint == 0)
+    zero = np.zeros(s.n_dofs)
+    rest = rest_fn(beta)
+    posed0 = prob.art.pose(rest, zero, np.zeros(3))
+    starts = []
+    if len(prob.landmarks) >= 4:
+        source = _landmark_points(prob, posed0)
+        target = np.concatenate([y for _, _, y in prob.landmarks.surface] + [e[1] for e in prob.landmarks.joints]
+                                ).reshape(-1, 3)
+        R = _kabsch(source, target)
+        frame = prob.art.frames[0]
+        theta = zero.copy()
+        theta[root_dofs] = Rotation.from_matrix(frame.T @ R @ frame).as_euler("XYZ")
+        starts.append(theta)
+    else:
+        axes = prob.art.dof_axes(posed0)[root_dofs]
+        yaw_dof = root_dofs[np.argmax(np.abs(axes[:, 1]))]
+        sign = np.sign(axes[np.argmax(np.abs(axes[:, 1])), 1])
+        for yaw in (0.0, 0.5 * np.pi, np.pi, -0.5 * np.pi):
+            theta = zero.copy()
+            theta[yaw_dof] = yaw * sign
+            starts.append(theta)
+    free = np.concatenate([root_dofs, s.n_dofs + np.arange(3)])
+    region = prob.region
+    best = None
+    for theta in starts:
+        theta = np.clip(theta, prob.lower, prob.upper)
+        posed = prob.art.pose(rest, theta, np.zeros(3))
+        if len(prob.landmarks) >= 4:
+            translation = (target - _landmark_points(prob, posed)).mean(0)
+        else:
+            translation = prob.scan.points.mean(0) - posed.vertices[region].mean(0)
+        theta, translation, _ = _lm_pose(prob, rest_fn, theta, translation, beta, free, c.init_iterations,
+                                         lambda it: c.gate_start * 2, False, None, [], "align")
+        cost = _truncated_chamfer(prob, prob.art.pose(rest, theta, translation), c.gate_start)
+        history.append({"stage": "align", "root_deg": np.degrees(theta[root_dofs]).round(1).tolist(),
+                        "cost": float(cost)})
+        if best is None or cost < best[0]:
+            best = (cost, theta, translation)
+    return best[1], best[2], beta
+
+
+def _landmark_points(prob: _Problem, posed: Posed) -> np.ndarray:
+    """(L, 3) model positions of the landmarks (surface first, then joints) on ``posed``."""
+    pts = [np.einsum("c,cd->d", b, posed.vertices[prob.faces[t]]) for t, b, _ in prob.landmarks.surface]
+    pts += [_joint_point(posed.joints, e) for e in prob.landmarks.joints]
+    return np.asarray(pts).reshape(-1, 3)
+
+
+def _kabsch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Rotation R (3, 3) minimising sum ||R (s - s_mean) - (t - t_mean)||^2."""
+    a, b = source - source.mean(0), target - target.mean(0)
+    u, _, vt = np.linalg.svd(b.T @ a)
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1, 1, d]) @ vt
+
+
+def _truncated_chamfer(prob: _Problem, posed: Posed, gate: float) -> float:
+    """Mean squared distance, truncated at ``gate``, scan -> template and template region ->
+    scan: a score of a start that does not depend on how many correspondences pass a gate."""
+    ids = prob.sample(prob.config.sample_points)
+    d_fwd = np.minimum(cKDTree(posed.vertices).query(prob.scan.points[ids])[0], gate)
+    d_rev = np.minimum(prob.scan_tree.query(posed.vertices[prob.region])[0], gate)
+    return float(np.mean(d_fwd ** 2) + np.mean(d_rev ** 2))

@@ -1,0 +1,161 @@
+"""Scan registration: articulation Jacobians, closest points, scan validation, metrics, recovery."""
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from ghum_dr.register import (RegisterConfig, Scan, ScanError, load_scan, prepare_scan, register_scan,
+                              registration_metrics, save_registration)
+from ghum_dr.register.articulation import Articulation
+from ghum_dr.register.cli import NotAPersonError, check_person, load_landmarks
+from ghum_dr.register.closest import MeshIndex
+from ghum_dr.template.mesh import closest_surface_points
+
+
+def posed_truth(model, seed=5, pose_scale=0.1):
+    p = model.sample(seed=seed, pose_scale=pose_scale)
+    p.beta_f[:] = 0
+    p.translation[:] = [0.03, 0.9, -0.05]
+    return p, model(p).vertices.numpy()[0].astype(np.float64)
+
+
+def surface_scan(model, vertices, n, seed=0, noise=0.0):
+    """A scan in a different topology: random surface samples (+ noise along the normal)."""
+    mesh = trimesh.Trimesh(vertices, model.faces, process=False)
+    points, face = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    normals = mesh.face_normals[face]
+    points = points + normals * np.random.default_rng(seed).normal(scale=noise, size=(n, 1))
+    return Scan(points, normals)
+
+
+def test_articulation_matches_model_and_finite_differences(ghuml):
+    p, vertices = posed_truth(ghuml, pose_scale=0.3)
+    basis = ghuml.arrays["shape_basis"].reshape(ghuml.n_shape, -1, 3)
+    rest = ghuml.rest_vertices + np.tensordot(p.beta_b[0], basis, axes=1)
+    art = Articulation(ghuml)
+    posed = art.pose(rest, p.theta[0], p.translation[0])
+    assert np.abs(posed.vertices - vertices).max() < 1e-5
+    J, Jj = art.jacobian(posed, rest), art.joint_jacobian(posed)
+    h = 1e-6
+    for k in [0, 1, 5, 20, 47, 60, 90, 120, 121, 123]:
+        d = np.zeros(124)
+        d[k] = h
+        a = art.pose(rest, p.theta[0] + d[:121], p.translation[0] + d[121:])
+        b = art.pose(rest, p.theta[0] - d[:121], p.translation[0] - d[121:])
+        np.testing.assert_allclose(J[:, :, k], (a.vertices - b.vertices) / (2 * h), atol=2e-7)
+        np.testing.assert_allclose(Jj[:, :, k], (a.joints - b.joints) / (2 * h), atol=2e-7)
+    M, o = art.linear_map(posed)
+    np.testing.assert_allclose(np.einsum("vab,vb->va", M, rest) + o, posed.vertices, atol=1e-12)
+
+
+def test_closest_points_match_brute_force(ghuml, rng):
+    V = ghuml.rest_vertices
+    points = V[rng.choice(len(V), 400)] + rng.normal(scale=0.01, size=(400, 3))
+    hits = MeshIndex(ghuml.faces, len(V)).query(points, V)
+    tri, bary = closest_surface_points(points, V, ghuml.faces)
+    exact = np.linalg.norm(np.einsum("nk,nkd->nd", bary, V[ghuml.faces[tri]]) - points, axis=1)
+    assert np.abs(hits.distance - exact).max() < 1e-9
+    np.testing.assert_allclose(np.linalg.norm(hits.normals, axis=1), 1.0)
+
+
+def test_prepare_scan_validation(rng):
+    pts = rng.normal(size=(500, 3)) * [0.2, 0.5, 0.1] + [0, 0.9, 0]
+    pts[:, 1] = np.linspace(0, 1.7, 500)
+    with pytest.raises(ScanError, match="at least 100"):
+        prepare_scan(Scan(np.zeros((0, 3))))
+    with pytest.raises(ScanError, match=r"\(N, 3\)"):
+        prepare_scan(Scan(np.zeros((10, 2))))
+    bad = pts.copy()
+    bad[:7] = np.nan
+    clean, report = prepare_scan(Scan(bad))
+    assert report["n_nonfinite_dropped"] == 7 and len(clean) == 493 and report["normals"] == "estimated"
+    with pytest.raises(ScanError, match="looks like mm"):
+        prepare_scan(Scan(pts * 1000))
+    with pytest.raises(ScanError, match="looks like cm"):
+        prepare_scan(Scan(pts * 100))
+    clean, report = prepare_scan(Scan(pts * 100), units="auto")
+    assert report["unit_scale"] == 0.01 and np.allclose(clean.points, pts)
+    with pytest.raises(ScanError, match="Cannot detect"):
+        prepare_scan(Scan(pts * 30), units="auto")
+    with pytest.raises(ScanError, match="Unknown scan kind"):
+        prepare_scan(Scan(pts), kind="foot")
+
+
+def test_load_scan_errors(tmp_path):
+    with pytest.raises(ScanError, match="does not exist"):
+        load_scan(tmp_path / "missing.ply")
+    (tmp_path / "corrupt.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\ngarbage")
+    with pytest.raises(ScanError, match="Could not read|no geometry|at least"):
+        prepare_scan(load_scan(tmp_path / "corrupt.ply"))
+
+
+def test_metrics_zero_for_exact_registration(ghuml):
+    _, vertices = posed_truth(ghuml)
+    scan = surface_scan(ghuml, vertices, 3000)
+    m = registration_metrics(ghuml, vertices, scan.points, vertices)
+    for region in ("all", "body", "head", "hands"):
+        assert m[region]["icp_mm"] < 1e-6 and m[region]["vertex_mm"] == 0.0
+        assert m[region]["chamfer_mm"] < 15  # vertex -> sample distances of a 3k-point scan
+    shifted = registration_metrics(ghuml, vertices + [0, 0, 0.002], scan.points, vertices)
+    assert shifted["all"]["vertex_mm"] == pytest.approx(2.0)
+    assert 0.5 < shifted["all"]["icp_mm"] < 2.0
+
+
+def test_not_a_person_check():
+    check_person({"all": {"chamfer_mm": 3.0}, "outlier_fraction": 0.01}, "x")
+    with pytest.raises(NotAPersonError, match="does not match"):
+        check_person({"all": {"chamfer_mm": 80.0}, "outlier_fraction": 0.5}, "x")
+
+
+def test_landmarks_json(ghuml, tmp_path):
+    name = sorted(ghuml.landmarks)[0]
+    path = tmp_path / "l.json"
+    path.write_text(json.dumps({"joints": {"wrist_l": [0, 1, 0]}, "surface": {name: [0, 1.5, 0.1]}}))
+    lm = load_landmarks(path, ghuml)
+    assert len(lm) == 2 and lm.joints[0][0] == ghuml.skeleton.index("wrist_l")
+    path.write_text(json.dumps({"surface": {"nose_tip_typo": [0, 0, 0]}}))
+    with pytest.raises(ScanError, match="unknown surface landmark"):
+        load_landmarks(path, ghuml)
+
+
+@pytest.mark.slow
+def test_registration_recovers_synthetic_scan(ghuml, tmp_path):
+    """Posed, reshaped GHUML body with a free-form bump outside the shape space, scanned as
+    random surface samples with 0.5 mm noise: registration recovers the vertices."""
+    p, vertices = posed_truth(ghuml, pose_scale=0.1)
+    belly = np.flatnonzero(np.array(ghuml.part_names)[ghuml.part_labels] == "abdomen")
+    centre = vertices[belly[np.argmax(vertices[belly, 2])]]
+    bump = np.exp(-((vertices - centre) ** 2).sum(1) / 0.05 ** 2)
+    normals = trimesh.Trimesh(vertices, ghuml.faces, process=False).vertex_normals
+    truth = vertices + 0.01 * bump[:, None] * normals          # 1 cm bump on the belly
+    scan = surface_scan(ghuml, truth, 12000, noise=0.0005)
+    config = RegisterConfig(sample_points=5000, param_iterations=10, acap_rounds=3)
+    reg = register_scan(scan, ghuml, config=config)
+    m = save_registration(tmp_path / "reg", reg, ghuml, scan.points, truth)
+    assert m["body"]["vertex_mm"] < 4.0, m
+    assert m["all"]["icp_mm"] < 1.0, m
+    bumped = bump > 0.5
+    # the 10 mm bump is mostly recovered (measured ~5 mm left on its vertices; see docs)
+    assert np.linalg.norm(reg.vertices[bumped] - truth[bumped], axis=1).mean() < 6.5e-3, m
+    for f in ("registration.npz", "metrics.json", "heatmap.png", "registered.ply"):
+        assert (tmp_path / "reg" / f).is_file()
+    saved = np.load(tmp_path / "reg" / "registration.npz")
+    assert saved["vertices"].shape == (ghuml.n_vertices, 3) and saved["theta"].shape == (121,)
+    assert str(saved["model"]) == "ghuml" and saved["rest_vertices"].shape == (ghuml.n_vertices, 3)
+
+
+def test_spiral_cameras_and_colourless_scan():
+    from ghum_dr.register.landmarks import NoLandmarksError, scan_mesh, spiral_cameras
+
+    centre = np.array([0.0, 0.9, 0.0])
+    cams = spiral_cameras(centre, 1.8, views_per_radius=5, radii=(1.0, 0.6, 0.4))
+    assert len(cams) == 15
+    dist = np.array([np.linalg.norm(c.center - centre) for c in cams])
+    assert len(np.unique(dist.round(6))) == 3                      # three sphere radii
+    for c in cams:                                                 # every camera looks at the centre
+        np.testing.assert_allclose(c.project(centre[None])[0], [c.cx, c.cy], atol=1e-6)
+    heights = np.array([c.center[1] for c in cams[:5]])
+    assert (np.diff(heights) > 0).all()                            # the spiral climbs
+    with pytest.raises(NoLandmarksError, match="no colours"):
+        scan_mesh(Scan(np.zeros((200, 3))))
