@@ -351,7 +351,7 @@ def test_cli_end_to_end(ghum, tmp_path):
     args = parser.parse_args(["fit", str(tmp_path / "img.png"), "--keypoints", str(tmp_path / "kp.json"),
                               "--masks", str(tmp_path / "mask.png"), "--cameras", str(tmp_path / "cams.json"),
                               "--out", str(tmp_path / "out"), "--size", "64", "--iterations", "5",
-                              "--inits", "rest", "back", "--quiet"])
+                              "--inits", "rest", "back", "--pose-prior", "flow", "--quiet"])
     lines = []
     assert run_fit_command(args, log=lines.append) == 0, lines
     files = sorted(os.listdir(tmp_path / "out"))
@@ -359,6 +359,7 @@ def test_cli_end_to_end(ghum, tmp_path):
                             "fit_loss.png", "fit_report.json"])
     report = json.loads((tmp_path / "out" / "fit_report.json").read_text())
     assert report["keypoint_error_px"]["img"][KP_SET]["mean"] < 3.0
+    assert report["config"]["pose_prior"] == "flow"
 
 
 @pytest.mark.slow

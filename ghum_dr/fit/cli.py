@@ -53,6 +53,9 @@ def add_fit_command(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--inits", nargs="+", default=None, metavar="INIT",
                    choices=("rest", "back", "arms_down", "arms_up", "turn_left", "turn_right"),
                    help="initial configurations to start from (default: all six)")
+    p.add_argument("--pose-prior", default=None, choices=("gaussian", "flow"),
+                   help="pose prior: diagonal Gaussian (default) or the normalizing-flow priors "
+                        "(optimises body and hands in the flow's latent space)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
@@ -165,6 +168,8 @@ def run_fit_command(args, log=print) -> int:
             overrides["full_iterations"] = int(args.iterations)
         if args.optimizer is not None:
             overrides["optimizer"] = args.optimizer
+        if getattr(args, "pose_prior", None):
+            overrides["pose_prior"] = args.pose_prior
         if getattr(args, "inits", None):
             overrides["inits"] = tuple(args.inits)
         result = fit(model, targets, FitConfig(**overrides))
