@@ -24,7 +24,7 @@ def _import_ray():
     try:
         import ray
     except ImportError:
-        raise RuntimeError("--ray needs the 'ray' package: pip install ray==2.60.0") from None
+        raise RuntimeError("--ray needs the 'ray' package: pip install 'ghum_dr[distributed]' (ray==2.60.0)") from None
     return ray
 
 
