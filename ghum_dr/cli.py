@@ -4,11 +4,18 @@
     ghum-dr info [--model ghum|ghuml]
     ghum-dr skeleton
     ghum-dr fit IMAGE [IMAGE ...] [--keypoints K.json ...] [--masks M.png ...] [--cameras C.json]
+    ghum-dr synth --n N --out DIR [--seed S] [--config FILE] [--workers K] [--ray [ADDRESS]]
+    ghum-dr export PARAMS.npz --out BODY.glb [--animate] [--fps F]   (rigged glTF 2.0)
+    ghum-dr train CONFIG.json [--out DIR] [--install]
     ghum-dr build-assets [--out DIR]
+    ghum-dr world --subjects N --poses M --out DIR [--seed S] [--heads H] [--hands K] [--overwrite]
+    ghum-dr register SCAN [SCAN ...] | --world DIR [--model ghum|ghuml] --out DIR   (scan registration)
+    ghum-dr prior retarget|train|sample ...   (mocap retargeting, flow pose priors)
 """
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 import time
 from pathlib import Path
@@ -68,6 +75,19 @@ def info(model_name: str) -> None:
         print(f"{j.name:22s} {j.parent or '-':22s} {j.group:7s} {j.axes:5s} {limits}")
 
 
+#: Subcommands that live with their package: name -> module defining
+#: ``add_<name>_command(subparsers)`` and ``run_<name>_command(args) -> exit code``.
+PACKAGE_COMMANDS = {
+    "fit": "ghum_dr.fit.cli",
+    "synth": "ghum_dr.synth.cli",
+    "export": "ghum_dr.export.cli",
+    "world": "ghum_dr.world.cli",
+    "register": "ghum_dr.register.cli",
+    "train": "ghum_dr.train.cli",
+    "prior": "ghum_dr.prior.cli",
+}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="ghum-dr", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -79,14 +99,14 @@ def main(argv=None) -> int:
     p = commands.add_parser("info", help="print the model and its skeleton table")
     p.add_argument("--model", default="ghum", choices=("ghum", "ghuml"))
     commands.add_parser("skeleton", help="print the skeleton table as Markdown (docs/skeleton.md)")
-    from ghum_dr.fit.cli import add_fit_command, run_fit_command
-
-    add_fit_command(commands)
+    for name, module in PACKAGE_COMMANDS.items():
+        getattr(importlib.import_module(module), f"add_{name}_command")(commands)
     p = commands.add_parser("build-assets", help="rebuild the template assets from MakeHuman")
     p.add_argument("--out", type=Path, default=None, help="folder (default: the package's assets)")
     args = parser.parse_args(argv)
-    if args.command == "fit":
-        return run_fit_command(args)
+    if args.command in PACKAGE_COMMANDS:
+        module = importlib.import_module(PACKAGE_COMMANDS[args.command])
+        return getattr(module, f"run_{args.command}_command")(args)
     try:
         if args.command == "demo":
             demo(args.model, args.seed, args.size, args.out)

@@ -1,8 +1,10 @@
 """Small file helpers shared by the toolkit: atomic writes and mesh export."""
 from __future__ import annotations
 
+import io
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +23,23 @@ def commit(tmp: Path, path: Path) -> str:
     os.chmod(tmp, 0o644)  # mkstemp creates 0600 files
     os.replace(tmp, path)
     return str(path)
+
+
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+def npz_bytes(arrays: dict) -> bytes:
+    """``numpy.savez``-compatible bytes with fixed zip entry dates and sorted keys
+    (``np.savez`` stamps the current time, so equal arrays would give different files)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for key in sorted(arrays):
+            entry = io.BytesIO()
+            np.lib.format.write_array(entry, np.asanyarray(arrays[key]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_DATE)
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, entry.getvalue())
+    return buf.getvalue()
 
 
 def write_mesh(path, vertices: np.ndarray, faces: np.ndarray) -> str:

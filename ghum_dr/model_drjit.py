@@ -81,13 +81,18 @@ class Params:
     def save(self, path, model: str = "") -> str:
         """Write to ``.npz`` (the parameter format fit, synth and train share): the four
         fields, ``format`` = :data:`PARAMS_FORMAT` and the model name. Atomic."""
-        from ghum_dr.io import atomic_path, commit
+        from ghum_dr.io import atomic_path, commit, npz_bytes
 
         path, tmp = atomic_path(path)
-        p = self.numpy()
-        with open(tmp, "wb") as f:
-            np.savez(f, format=PARAMS_FORMAT, model=model, **{k: getattr(p, k) for k in _FIELDS})
+        tmp.write_bytes(npz_bytes(self.file_arrays(model)))
         return commit(tmp, path)
+
+    def file_arrays(self, model: str = "") -> dict:
+        """The arrays of the ``.npz`` file :meth:`save` writes (byte-identical for equal
+        params: fixed zip dates)."""
+        p = self.numpy()
+        return {"format": np.array(PARAMS_FORMAT), "model": np.array(model),
+                **{k: getattr(p, k) for k in _FIELDS}}
 
     @classmethod
     def load(cls, path) -> "Params":
@@ -143,9 +148,10 @@ class _Structure:
 
 
 def forward_arrays(s: _Structure, batch: int, model: dict, theta, translation, beta_b, beta_f,
-                   pose_correctives=None, regress_from_vertices: bool = False):
+                   correctives=None, regress_from_vertices: bool = False):
     """The model on flat Dr.Jit arrays (see module docstring). Returns (vertices, joints)
-    as flat Float arrays of sizes B*V*3 and B*J*3. ``model`` holds the model's arrays.
+    as flat Float arrays of sizes B*V*3 and B*J*3. ``model`` holds the model's arrays;
+    ``correctives`` (flat B*V*3 or None) are pose-space offsets added to the rest shape.
 
     Three fused kernels: joint centres, forward kinematics (one thread per joint walks its
     ancestor chain), skinning (rest position, expression and LBS per vertex). The rest
@@ -156,9 +162,6 @@ def forward_arrays(s: _Structure, batch: int, model: dict, theta, translation, b
     """
     latents = (beta_b, beta_f)
     rest = _rest_by_gemm(s, batch, model, latents) if batch >= GEMM_MIN_BATCH else None
-    correctives = None
-    if pose_correctives is not None:
-        correctives = pose_correctives(TensorXf(theta, (batch, s.n_dofs))).array
     if regress_from_vertices:
         centres = _regress_joints(s, batch, model, latents)
     else:
@@ -316,13 +319,13 @@ def _skin(s: _Structure, batch: int, model: dict, latents, transforms: Matrix4f,
 class _Runner:
     """Frozen primal and VJP functions for one model structure and batch size."""
 
-    def __init__(self, structure: _Structure, batch: int, pose_correctives=None):
-        def primal(model, theta, translation, beta_b, beta_f, regress_from_vertices=False):
+    def __init__(self, structure: _Structure, batch: int):
+        def primal(model, theta, translation, beta_b, beta_f, correctives=None, regress_from_vertices=False):
             return forward_arrays(structure, batch, model, theta, translation, beta_b, beta_f,
-                                  pose_correctives, regress_from_vertices)
+                                  correctives, regress_from_vertices)
 
         def vjp(model, inputs, grad_vertices, grad_joints, flags):
-            model_flags, input_flags = flags
+            model_flags, input_flags = flags  # fixed per frozen copy (see _vjp_for)
             model = dict(model)
             for key in model_flags:
                 model[key] = Float(model[key])
@@ -340,8 +343,18 @@ class _Runner:
                     [dr.grad(x) for x, on in zip(inputs, input_flags) if on])
 
         self.primal = dr.freeze(primal)
-        self.vjp = dr.freeze(vjp)
+        self._vjp_source = vjp
+        self._vjps = {}
         self.primal_unfrozen = primal
+
+    def vjp(self, model, inputs, grad_vertices, grad_joints, flags):
+        """The frozen VJP for this combination of gradient flags. One frozen function per
+        combination: a frozen function replayed with other Python-side flags would return
+        the recorded (wrong) set of gradients."""
+        if flags not in self._vjps:
+            source = self._vjp_source
+            self._vjps[flags] = dr.freeze(lambda m, i, gv, gj: source(m, i, gv, gj, flags))
+        return self._vjps[flags](model, inputs, grad_vertices, grad_joints)
 
 
 class _ForwardOp(dr.CustomOp):
@@ -354,7 +367,8 @@ class _ForwardOp(dr.CustomOp):
         self.inputs = list(inputs)
         self.model_flags, self.input_flags = flags  # dr.custom detaches before eval
         self.runner = runner
-        return runner.primal(self.model, *self.inputs, bool(set(self.model_flags) & REGRESSOR_INPUTS))
+        return runner.primal(self.model, *self.inputs,
+                             regress_from_vertices=bool(set(self.model_flags) & REGRESSOR_INPUTS))
 
     def backward(self):
         grad_vertices, grad_joints = self.grad_out()
@@ -368,6 +382,132 @@ class _ForwardOp(dr.CustomOp):
 
     def name(self):
         return "GhumForward"
+
+
+def _prelu(x: TensorXf, slope: TensorXf) -> TensorXf:
+    return dr.maximum(x, 0) + slope * dr.minimum(x, 0)
+
+
+class LatentMLP:
+    """The nonlinear part of a VAE decoder: h = g(beta), TensorXf (B, L) -> (B, L).
+
+    Layers ``x <- PReLU(x W_l + b_l)`` (weights (n_in, n_out), biases and PReLU slopes
+    (1, n_out), all TensorXf). The decoder's last, linear layer is the model's basis, so
+    the rest shape is ``mean + basis^T g(beta)``: with identity layers and slopes 1 (the
+    PCA initialisation) g is the identity and the model is exactly the linear one.
+    """
+
+    def __init__(self, weights: list, biases: list, slopes: list):
+        if not (len(weights) == len(biases) == len(slopes)) or not weights:
+            raise ValueError("LatentMLP needs matching, non-empty weight/bias/slope lists.")
+        self.weights, self.biases, self.slopes = list(weights), list(biases), list(slopes)
+
+    @property
+    def parameters(self) -> list:
+        return self.weights + self.biases + self.slopes
+
+    def __call__(self, x: TensorXf) -> TensorXf:
+        for w, b, a in zip(self.weights, self.biases, self.slopes):
+            x = _prelu(dr.matmul(x, w) + b, a)
+        return x
+
+    def arrays(self, prefix: str) -> dict:
+        """numpy arrays for an asset: ``{prefix}_w{l}``, ``_b{l}``, ``_a{l}``."""
+        out = {}
+        for l, (w, b, a) in enumerate(zip(self.weights, self.biases, self.slopes)):
+            out.update({f"{prefix}_w{l}": w.numpy(), f"{prefix}_b{l}": b.numpy().ravel(),
+                        f"{prefix}_a{l}": a.numpy().ravel()})
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, prefix: str):
+        """The MLP stored by :meth:`arrays`, or None when the asset has none."""
+        n = sum(1 for k in arrays if k.startswith(f"{prefix}_w"))
+        if not n:
+            return None
+        as_row = lambda a: TensorXf(np.asarray(a, np.float32).reshape(1, -1))
+        return cls([TensorXf(np.asarray(arrays[f"{prefix}_w{l}"], np.float32)) for l in range(n)],
+                   [as_row(arrays[f"{prefix}_b{l}"]) for l in range(n)],
+                   [as_row(arrays[f"{prefix}_a{l}"]) for l in range(n)])
+
+    @classmethod
+    def identity(cls, latent: int, hidden=(128, 128)):
+        """Identity-initialised layers latent -> hidden... -> latent (g(beta) = beta)."""
+        sizes = (latent, *hidden, latent)
+        weights = [TensorXf(np.eye(a, b, dtype=np.float32)) for a, b in zip(sizes[:-1], sizes[1:])]
+        return cls(weights, [TensorXf(np.zeros((1, n), np.float32)) for n in sizes[1:]],
+                   [TensorXf(np.ones((1, n), np.float32)) for n in sizes[1:]])
+
+
+PSD_GROUPS = ("face", "body", "hand_l", "hand_r")  # the paper's head, body and hand masks
+
+
+class PoseSpaceDeformation:
+    """Pose-space correctives D(theta) (paper sec. 3.3, fig. 5): TensorXf (B, n_dofs) -> (B, 3V).
+
+    Feature f = R_j(theta_j) - I per joint (local Rx Ry Rz, 9 numbers, (B, 9J)), masked
+    into the skeleton's 4 groups; every group goes through the *same* ReLU layer
+    (``hidden_weight`` (9J, H), ``hidden_bias`` (1, H)), the H-vectors are summed and a
+    linear layer ``output_weight`` (H, 3V) (L1-sparse in training) gives the offsets. The
+    rest pose's response is subtracted, so D(0) = 0 exactly.
+    """
+
+    def __init__(self, skeleton: Skeleton, hidden_weight: TensorXf, hidden_bias: TensorXf,
+                 output_weight: TensorXf):
+        self.hidden_weight, self.hidden_bias, self.output_weight = hidden_weight, hidden_bias, output_weight
+        n = skeleton.n_joints
+        dof_index = np.full((n, 3), skeleton.n_dofs, np.uint32)
+        dof_index[skeleton.dof_joint, skeleton.dof_axis] = np.arange(skeleton.n_dofs)
+        self._n_dofs, self._n_joints = skeleton.n_dofs, n
+        self._dof_index = UInt32(dof_index.ravel())
+        groups = np.array([j.group for j in skeleton.joints])
+        self._masks = [TensorXf(np.repeat(groups == g, 9).astype(np.float32).reshape(1, -1))
+                       for g in PSD_GROUPS]
+
+    @property
+    def parameters(self) -> list:
+        return [self.hidden_weight, self.hidden_bias, self.output_weight]
+
+    def features(self, theta: TensorXf) -> TensorXf:
+        """(B, 9J) local rotation minus identity, row-major 3x3 per joint (one kernel: each
+        lane computes its joint's rotation and keeps one entry)."""
+        batch = theta.shape[0]
+        i = dr.arange(UInt32, batch * self._n_joints * 9)
+        row, e = i // 9, i % 9
+        b, j = row // self._n_joints, row % self._n_joints
+        rotation = dr.identity(Matrix3f)
+        for axis in range(3):
+            dof = dr.gather(UInt32, self._dof_index, j * 3 + axis)
+            angle = dr.gather(Float, theta.array, b * self._n_dofs + dof, dof < self._n_dofs, mode=DIRECT)
+            rotation = rotation @ _axis_rotation(axis, angle)
+        value = Float(0.0)
+        for k in range(9):
+            value = dr.select(e == k, rotation[k // 3][k % 3] - (1.0 if k % 4 == 0 else 0.0), value)
+        return TensorXf(value, (batch, 9 * self._n_joints))
+
+    def hidden(self, features: TensorXf) -> TensorXf:
+        """(B, H): sum over the 4 groups of ReLU(masked features W + b), minus the rest response."""
+        total = None
+        for mask in self._masks:
+            h = dr.maximum(dr.matmul(features * mask, self.hidden_weight) + self.hidden_bias, 0)
+            total = h if total is None else total + h
+        return total - 4 * dr.maximum(self.hidden_bias, 0)
+
+    def __call__(self, theta: TensorXf) -> TensorXf:
+        return dr.matmul(self.hidden(self.features(theta)), self.output_weight)
+
+    def arrays(self) -> dict:
+        return {"psd_hidden_weight": self.hidden_weight.numpy(),
+                "psd_hidden_bias": self.hidden_bias.numpy().ravel(),
+                "psd_output_weight": self.output_weight.numpy()}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, skeleton: Skeleton):
+        if "psd_hidden_weight" not in arrays:
+            return None
+        f32 = lambda k: np.asarray(arrays[k], np.float32)
+        return cls(skeleton, TensorXf(f32("psd_hidden_weight")),
+                   TensorXf(f32("psd_hidden_bias").reshape(1, -1)), TensorXf(f32("psd_output_weight")))
 
 
 class ParamsError(ValueError):
@@ -425,9 +565,34 @@ class GhumModel:
             n_face=len(arrays["expression_vertices"]),
             max_depth=len(skeleton.depth_order) - 1,
             influences=int(arrays["skin_joints"].shape[1]))
-        self.pose_correctives = None
+        self.shape_decoder = LatentMLP.from_arrays(arrays, "shape_decoder")
+        self.expression_decoder = LatentMLP.from_arrays(arrays, "expression_decoder")
+        self._latent_offsets = self._fold_decoder_offsets(arrays)
+        self.pose_correctives = PoseSpaceDeformation.from_arrays(arrays, skeleton)
         self._runners = {}
         self._joint_cache = (None, {})
+
+    def _fold_decoder_offsets(self, arrays: dict) -> dict:
+        """Make zero latents the mean body for VAE models too: the decoder's g(0) (nonzero
+        after training) is moved into the mean, ``rest_vertices`` and the joint bases, and
+        :meth:`__call__` feeds ``g(beta) - g(0)`` to the linear kernels. Returns {input slot:
+        g(0) (1, L)}; empty for linear models (and identity decoders change nothing)."""
+        offsets, mean = {}, self.rest_vertices.copy()
+        for slot, decoder, key in ((2, self.shape_decoder, "shape_basis"), (3, self.expression_decoder, "expression_basis")):
+            if decoder is None:
+                continue
+            width = arrays[key].shape[0]
+            h0 = decoder(TensorXf(np.zeros((1, width), np.float32))).numpy().astype(np.float64)
+            shift = (h0 @ np.asarray(arrays[key], np.float64)).reshape(-1, 3)
+            if key == "shape_basis":
+                mean += shift
+            else:
+                mean[arrays["expression_vertices"]] += shift
+            offsets[slot] = TensorXf(h0.astype(np.float32))
+        if offsets:
+            self.rest_vertices = mean
+            self.trainable["mean"] = _float(mean)
+        return offsets
 
     def __repr__(self) -> str:
         return (f"GhumModel({self.name!r}: {self.n_vertices} vertices, {self.skeleton.n_joints} joints, "
@@ -503,6 +668,15 @@ class GhumModel:
         """Posed vertices (B, V, 3) and joints (B, J, 3), differentiable w.r.t. the params
         (and :attr:`trainable`) when they are grad-enabled Dr.Jit tensors."""
         batch, inputs = self._as_inputs(params)
+        for slot, decoder, width in ((2, self.shape_decoder, self.n_shape),
+                                     (3, self.expression_decoder, self.n_expression)):
+            if decoder is not None:  # VAE: the basis is the decoder's last layer
+                h = decoder(TensorXf(inputs[slot], (batch, width)))
+                if slot in self._latent_offsets:
+                    h = h - self._latent_offsets[slot]
+                inputs[slot] = _opaque(h.array)
+        if self.pose_correctives is not None:  # outside the frozen kernels: any Dr.Jit callable
+            inputs.append(self._correctives(inputs[0], batch))
         runner = self._runner(batch)
         if frozen:
             flags = (tuple(k for k, v in self.trainable.items() if dr.grad_enabled(v)),
@@ -512,7 +686,7 @@ class GhumModel:
         else:
             model = {**self.trainable, **self.static, **self._joint_bases()}
             regress = any(dr.grad_enabled(self.trainable[k]) for k in REGRESSOR_INPUTS)
-            vertices, joints = runner.primal_unfrozen(model, *inputs, regress)
+            vertices, joints = runner.primal_unfrozen(model, *inputs, regress_from_vertices=regress)
         return Output(TensorXf(vertices, (batch, self.n_vertices, 3)),
                       TensorXf(joints, (batch, self.skeleton.n_joints, 3)), self.faces)
 
@@ -534,10 +708,18 @@ class GhumModel:
             })
         return self._joint_cache[1]
 
+    def _correctives(self, theta: Float, batch: int) -> Float:
+        """Flat (B*V*3) pose-space offsets from :attr:`pose_correctives`, shape-checked."""
+        out = self.pose_correctives(TensorXf(theta, (batch, self.skeleton.n_dofs)))
+        expected = (batch, 3 * self.n_vertices)
+        if tuple(out.shape) != expected:
+            raise ValueError(f"pose_correctives returned shape {tuple(out.shape)}; expected {expected}.")
+        return _opaque(out.array)
+
     def _runner(self, batch: int) -> _Runner:
-        key = (batch, id(self.pose_correctives))
+        key = (batch, self.pose_correctives is not None)  # structure of the frozen inputs
         if key not in self._runners:
-            self._runners[key] = _Runner(self.structure, batch, self.pose_correctives)
+            self._runners[key] = _Runner(self.structure, batch)
         return self._runners[key]
 
     def rest_joints(self) -> np.ndarray:
@@ -604,6 +786,12 @@ def _skeleton_arrays(skeleton: Skeleton, frames: np.ndarray) -> dict:
             "frames": Matrix3f(np.ascontiguousarray(np.transpose(frames, (1, 2, 0)), np.float32))}
 
 
+def _opaque(flat: Float) -> Float:
+    """Evaluated (never a literal baked into the frozen kernels), gradients kept."""
+    dr.make_opaque(flat)
+    return flat
+
+
 def _aligned_float(array) -> Float:
     """numpy -> Float through a 64-byte aligned float32 buffer: the alignment of input
     buffers is part of a frozen function's key, so unaligned inputs re-record it."""
@@ -648,31 +836,42 @@ def _check_arrays(name: str, arrays: dict, skeleton: Skeleton) -> None:
 
 
 MODEL_NAMES = ("ghum", "ghuml")
+# Every loadable name -> its asset file stem in ghum_dr/assets/. "ghum"/"ghuml" are the
+# default models; "-artist" the untrained template (MakeHuman's rig and PCA spaces);
+# "-trained" the end-to-end learned model (ghum_dr.train; VAE shape/expression spaces,
+# PSD, learned skinning and joint regressor) and "-trained-pca" its linear variant.
+MODEL_FILES = {
+    "ghum": "ghum", "ghuml": "ghuml", "ghum-artist": "ghum", "ghuml-artist": "ghuml",
+    "ghum-trained": "trained_ghum", "ghuml-trained": "trained_ghuml",
+    "ghum-trained-pca": "trained_ghum_pca", "ghuml-trained-pca": "trained_ghuml_pca",
+}
 
 
 def available_models() -> list[str]:
     """Names of the models whose assets are installed."""
-    return [name for name in MODEL_NAMES if asset_path(name).is_file()]
+    return [name for name in MODEL_FILES if asset_path(name).is_file()]
 
 
 def asset_path(name: str):
-    """Path of the shipped ``<name>.npz`` asset."""
+    """Path of the shipped asset of model ``name`` (a :data:`MODEL_FILES` name or a file stem)."""
     from importlib import resources
 
-    return resources.files("ghum_dr.assets").joinpath(f"{name}.npz")
+    return resources.files("ghum_dr.assets").joinpath(f"{MODEL_FILES.get(name, name)}.npz")
 
 
 def load(name: str = "ghum") -> GhumModel:
-    """Load a shipped model: ``"ghum"`` (13,524 vertices) or ``"ghuml"`` (low resolution)."""
+    """Load a shipped model by name (:data:`MODEL_FILES`): ``"ghum"`` (13,524 vertices),
+    ``"ghuml"`` (low resolution), their ``-artist``, ``-trained`` and ``-trained-pca`` forms."""
     from ghum_dr.kinematics import load_skeleton
 
     key = str(name).lower()
-    if key not in MODEL_NAMES:
-        raise ValueError(f"Unknown model {name!r}; choose one of {MODEL_NAMES}.")
+    if key not in MODEL_FILES:
+        raise ValueError(f"Unknown model {name!r}; choose one of {tuple(MODEL_FILES)}.")
     path = asset_path(key)
     if not path.is_file():
-        raise FileNotFoundError(f"Model asset {path} is missing; rebuild it with "
-                                "`python -m ghum_dr.template.build` (or reinstall ghum_dr).")
+        hint = ("train it with `ghum-dr train ghum_dr/train/configs/full.json --install`" if "trained" in key
+                else "rebuild it with `python -m ghum_dr.template.build` (or reinstall ghum_dr)")
+        raise FileNotFoundError(f"Model asset {path} is missing; {hint}.")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}

@@ -257,6 +257,10 @@ def test_params_save_load_round_trip(ghum, tmp_path):
     path = p.save(tmp_path / "params.npz", model="ghum")
     q = ghum_dr.Params.load(path)
     assert all(np.array_equal(getattr(p, f), getattr(q, f)) for f in FIELDS)
+    again = p.save(tmp_path / "again.npz", model="ghum")   # same params, same bytes (no timestamps)
+    assert open(again, "rb").read() == open(path, "rb").read()
+    with np.load(path) as data:
+        assert str(data["model"]) == "ghum" and str(data["format"]) == "ghum_dr.params/1"
     with pytest.raises(ValueError, match="not a ghum_dr parameter file"):
         (tmp_path / "other.npz").write_bytes(b"junk")
         ghum_dr.Params.load(tmp_path / "other.npz")

@@ -1,4 +1,5 @@
 """The scan world: contract API, ground truth vs scans, holes, determinism, resume, bad input."""
+import dataclasses
 import json
 import shutil
 
@@ -290,7 +291,8 @@ def test_subject_height_and_bmi_within_the_documented_ranges(world):
     """docs/world.md: heights 1.40-1.98 m, BMI 16-40 (paper: 1.48-1.92 m, BMI 17.5-39.2)."""
     from ghum_dr.template import population as pop
 
-    params = pop.sample_population(30, seed=0, local_sigma=WorldConfig(subjects=1).local_sigma)
+    params = pop.sample_population(30, seed=generate.population_seed(0),
+                                   local_sigma=WorldConfig(subjects=1).local_sigma)
     stats = [pop.anthropometrics(v) for v in pop.population_vertices(params)]
     height = np.array([s["height_m"] for s in stats])
     bmi = np.array([s["bmi"] for s in stats])
@@ -301,3 +303,16 @@ def test_subject_height_and_bmi_within_the_documented_ranges(world):
     record = world.subjects[0]                           # the manifest states them per subject
     assert record["height_m"] == pytest.approx(
         pop.anthropometrics(pop.body_vertices(params[0]))["height_m"])
+
+
+def test_world_subjects_are_not_the_template_population():
+    """The template's shape space is built from sample_population(400, 0) and training
+    draws seeds + 11 / + 12: world subjects (held-out test bodies) must be other bodies."""
+    from ghum_dr.template import population as pop
+
+    def key(p):
+        return tuple(round(float(v), 9) for v in dataclasses.astuple(p) if isinstance(v, float))
+
+    seen = {key(p) for seed in (0, 11, 12) for p in pop.sample_population(400, seed=seed)}
+    world = pop.sample_population(12, seed=generate.population_seed(0))
+    assert not seen & {key(p) for p in world}

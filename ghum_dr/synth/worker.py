@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ghum_dr.io import npz_bytes
 from ghum_dr.synth import writer
 from ghum_dr.synth.config import SynthConfig
 from ghum_dr.synth.render import SynthRenderer, background_image
@@ -58,7 +59,7 @@ class SampleWorker:
             names["depth"]: writer.exr_bytes({"Z": images.depth}),
             names["normals"]: writer.exr_bytes({"RGB": images.normals}),
             names["cameras"]: writer.json_bytes(camera_json(sample.camera)),
-            names["params"]: writer.npz_bytes(params_arrays(sample.params, self.model.name)),
+            names["params"]: npz_bytes(sample.params.file_arrays(self.model.name)),
         }
         kp2d, kp3d = keypoint_json(self.model, sample, images.depth)
         files[names["keypoints"]] = writer.json_bytes(kp2d)
@@ -67,7 +68,7 @@ class SampleWorker:
             "format": writer.FORMAT, "index": int(index), "seed": self.seed,
             "lighting": sample.lighting, "background": sample.background, "skin": sample.skin,
             "render_seed": sample.render_seed, "pose_source": c.pose.source,
-            "params": {k: v.tolist() for k, v in params_arrays(sample.params, self.model.name).items()
+            "params": {k: v.tolist() for k, v in sample.params.file_arrays(self.model.name).items()
                        if v.dtype.kind == "f"},
             "coverage": float(images.mask.mean()),
             "files": {rel: {"bytes": len(data), "sha256": writer.sha256(data)}
@@ -84,15 +85,6 @@ def camera_json(camera) -> dict:
     return {"format": CAMERAS_FORMAT, "cameras": [{
         "name": "view0", "K": camera.K.tolist(), "R": camera.R.tolist(), "t": camera.t.tolist(),
         "width": camera.width, "height": camera.height}]}
-
-
-def params_arrays(params, model_name: str) -> dict:
-    """The arrays of a ``ghum_dr.params/1`` file (what :meth:`Params.save` writes)."""
-    from ghum_dr.model_drjit import PARAMS_FORMAT
-
-    p = params.numpy()
-    return {"format": np.array(PARAMS_FORMAT), "model": np.array(model_name),
-            "theta": p.theta, "translation": p.translation, "beta_b": p.beta_b, "beta_f": p.beta_f}
 
 
 def keypoint_json(model, sample, depth=None) -> tuple[dict, dict]:

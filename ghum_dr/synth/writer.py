@@ -31,7 +31,6 @@ import io
 import json
 import os
 import tempfile
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +43,6 @@ SUFFIX = {"rgb": ".png", "mask": ".png", "parts": ".png", "depth": ".exr", "norm
           "keypoints": ".json", "keypoints3d": ".json", "cameras": ".json", "params": ".npz",
           "meta": ".json"}
 MANIFEST = "manifest.json"
-_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
 def sample_name(index: int) -> str:
@@ -115,20 +113,6 @@ def read_exr(path) -> dict:
 
     with OpenEXR.File(str(path)) as f:
         return {k: np.array(v.pixels) for k, v in f.channels().items()}
-
-
-def npz_bytes(arrays: dict) -> bytes:
-    """``numpy.savez``-compatible bytes with fixed zip entry dates (np.savez stamps the
-    current time, which would make identical samples differ)."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-        for key in sorted(arrays):
-            entry = io.BytesIO()
-            np.lib.format.write_array(entry, np.asanyarray(arrays[key]), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_DATE)
-            info.external_attr = 0o644 << 16
-            zf.writestr(info, entry.getvalue())
-    return buf.getvalue()
 
 
 def json_bytes(data) -> bytes:

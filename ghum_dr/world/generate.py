@@ -6,7 +6,9 @@ when ``ghum_dr.prior`` ships mocap, else random poses), ``heads`` head close-ups
 expressions and ``hands`` hand close-ups with gestures (left, right, left, ...). Subjects
 are split by subject into train / val / test.
 
-Determinism: subject k is the k-th draw of ``sample_population(subjects, seed)``; every
+Determinism: subject k is the k-th draw of ``sample_population(subjects,
+population_seed(seed))`` -- a stream of its own, so no world subject is one of the bodies
+the template's shape space was built from (``sample_population(400, 0)``); every
 item draws from its own generator seeded by (seed, subject, item index), so an item is the
 same whether generated in one run, after a resume, or alone.
 """
@@ -143,8 +145,18 @@ def model_frames() -> np.ndarray:
     return u @ vt
 
 
+WORLD_STREAM = 0x776F726C64  # "world": keeps world subjects out of other population draws
+
+
+def population_seed(seed: int) -> int:
+    """The population seed of world ``seed``: distinct from the plain integer seeds the
+    template build (0) and training (seed + 11, + 12) give :func:`sample_population`."""
+    return int(np.random.SeedSequence([WORLD_STREAM, seed]).generate_state(1, np.uint64)[0])
+
+
 def make_subject(config: WorldConfig, index: int) -> Subject:
-    params = pop.sample_population(index + 1, seed=config.seed, local_sigma=config.local_sigma)[index]
+    params = pop.sample_population(index + 1, seed=population_seed(config.seed),
+                                   local_sigma=config.local_sigma)[index]
     body = pop.body_vertices(params)
     look = appearance.sample_look(np.random.default_rng([config.seed, index, 11]),
                                   {r: getattr(params, r) for r in pop.RACES})

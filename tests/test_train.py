@@ -1,0 +1,142 @@
+"""Block coordinate descent and the training tooling: planted-corrective recovery, the
+pose estimator, checkpoint/resume, configs and bad input."""
+import json
+
+import numpy as np
+import pytest
+
+from ghum_dr.model_drjit import TensorXf
+from ghum_dr.train.bcd import BlockCoordinateDescent
+from ghum_dr.train.config import DEFAULTS, ConfigError, TrainConfig
+from ghum_dr.train.data import DataError, RegistrationSet
+from ghum_dr.train.pose_estimator import estimate_poses
+from ghum_dr.train.synthetic import planted_psd, synthetic_set
+
+
+@pytest.fixture(scope="module")
+def planted(ghuml):
+    return planted_psd(ghuml, seed=0)
+
+
+@pytest.fixture(scope="module")
+def dataset(ghuml, planted):
+    return synthetic_set(ghuml, subjects=2, poses=5, seed=3, planted=planted)
+
+
+def _bcd(model, data, **overrides):
+    cfg = dict(DEFAULTS["bcd"], pose_every=0, train_skinning=False, train_regressor=False, lr=3e-3)
+    cfg.update(overrides)
+    beta = {s: np.zeros(model.n_shape) for s in data.rest}
+    bcd = BlockCoordinateDescent(model, data, beta, cfg, seed=0)
+    bcd.latents.beta_b[:] = _true_betas(model, data)
+    return bcd
+
+
+def _true_betas(model, data):
+    basis, mean = model.arrays["shape_basis"].astype(float), model.arrays["vertices"].astype(float).ravel()
+    return np.stack([np.linalg.lstsq(basis.T, data.rest[int(s)].ravel() - mean, rcond=None)[0] for s in data.subjects])
+
+
+@pytest.mark.slow
+def test_bcd_recovers_a_planted_pose_corrective(ghuml, dataset, planted):
+    """Poses fixed at the truth, PSD alone: the data term falls and the learned corrective
+    matches the planted one on the training poses (10 poses are too few to generalise to
+    new poses; that needs the scan world's data)."""
+    bcd = _bcd(ghuml, dataset, batch=4, lr=3e-3, lr_scale_psd=1.0,  # fast, weakly regularised
+               w_psd_magnitude=1e-3, w_psd_smooth=1e-2)
+    history = bcd.run(25, progress=False)
+    assert history[-1]["data"] < 0.4 * history[0]["data"]
+    theta = TensorXf(dataset.theta.astype(np.float32))
+    truth, learned = planted(theta).numpy(), bcd.psd(theta).numpy()
+    assert np.abs(learned - truth).mean() < 0.5 * np.abs(truth).mean()
+
+
+@pytest.fixture
+def one_thread():
+    """Float atomics (scatter reductions) are order-dependent with 2 threads; Adam can
+    amplify that noise on entries whose gradient is ~0. One thread makes runs repeatable."""
+    import drjit as dr
+    threads = dr.thread_count()
+    dr.set_thread_count(1)
+    yield
+    dr.set_thread_count(threads)
+
+
+def test_resume_equals_uninterrupted(ghuml, dataset, tmp_path, one_thread):
+    whole = _bcd(ghuml, dataset, train_skinning=True, train_regressor=True)
+    whole.run(2, progress=False)
+    first = _bcd(ghuml, dataset, train_skinning=True, train_regressor=True)
+    first.run(1, tmp_path / "ck.npz", progress=False)
+    resumed = _bcd(ghuml, dataset, train_skinning=True, train_regressor=True)
+    resumed.load(tmp_path / "ck.npz")
+    assert resumed.epoch == 1
+    resumed.run(2, progress=False)
+    for a, b in zip(whole.opt.params, resumed.opt.params):
+        assert np.abs(a.numpy() - b.numpy()).max() <= 1e-6 * (1 + np.abs(a.numpy()).max()), a.shape
+    assert resumed.history[-1]["data"] == pytest.approx(whole.history[-1]["data"], rel=1e-4)
+
+
+def test_pose_estimator_recovers_known_pose_within_limits(ghuml):
+    truth = ghuml.sample(2, seed=5, pose_scale=0.2)
+    targets = ghuml(truth).vertices.numpy()
+    init = truth.numpy()
+    init.theta = truth.theta + np.random.default_rng(0).normal(size=truth.theta.shape) * 0.05
+    fit = estimate_poses(ghuml, targets, np.ones(targets.shape[:2]), ghuml.clamp(init),
+                         iterations=150, global_iterations=0)
+    lower, upper = ghuml.joint_limits
+    assert (fit.params.theta >= lower - 1e-9).all() and (fit.params.theta <= upper + 1e-9).all()
+    assert fit.errors.max() < 1.5e-3  # metres, from ~1 cm at the perturbed start
+    start = np.linalg.norm(ghuml(ghuml.clamp(init)).vertices.numpy() - targets, axis=-1).mean()
+    assert fit.errors.mean() < 0.3 * start
+
+
+def test_data_filter_masks_close_ups(ghuml):
+    rest = {0: ghuml.rest_vertices}
+    data = RegistrationSet.from_arrays(ghuml, np.stack([ghuml.rest_vertices] * 3), [0, 0, 0],
+                                       ["body", "head", "hand_l"], rest)
+    assert data.masks[0].all()
+    assert data.masks[1][ghuml.face_mask].all() and not data.masks[1][ghuml.hand_l_mask].any()
+    assert data.masks[2][ghuml.hand_l_mask].all() and data.masks[2].sum() == ghuml.hand_l_mask.sum()
+
+
+def test_bad_registrations_give_clear_errors(ghuml):
+    rest = {0: ghuml.rest_vertices}
+    with pytest.raises(DataError, match="wrong topology"):
+        RegistrationSet.from_arrays(ghuml, np.zeros((1, 100, 3)), [0], ["body"], rest)
+    bad = np.stack([ghuml.rest_vertices])
+    bad[0, 5, 1] = np.nan
+    with pytest.raises(DataError, match="NaN"):
+        RegistrationSet.from_arrays(ghuml, bad, [0], ["body"], rest)
+    with pytest.raises(DataError, match="empty"):
+        RegistrationSet.from_arrays(ghuml, np.zeros((0, ghuml.n_vertices, 3)), [], [], rest)
+    with pytest.raises(DataError, match="no rest shape"):
+        RegistrationSet.from_arrays(ghuml, np.stack([ghuml.rest_vertices]), [7], ["body"], rest)
+    with pytest.raises(DataError, match="unknown item kinds"):
+        RegistrationSet.from_arrays(ghuml, np.stack([ghuml.rest_vertices]), [0], ["torso"], rest)
+    with pytest.raises(DataError, match="does not exist"):
+        RegistrationSet.from_world_truth("/nonexistent/world", ghuml)
+
+
+def test_config_rejects_unknown_keys_and_bad_values(tmp_path):
+    with pytest.raises(ConfigError, match="unknown config key.*'lr_typo'"):
+        TrainConfig({"bcd": {"lr_typo": 1.0}})
+    with pytest.raises(ConfigError, match="unknown config key"):
+        TrainConfig({"epochs": 3})
+    with pytest.raises(ConfigError, match="must be float"):
+        TrainConfig({"bcd": {"lr": "fast"}})
+    with pytest.raises(ConfigError, match="model must be"):
+        TrainConfig({"model": "smpl"})
+    path = tmp_path / "c.json"
+    path.write_text("{not json")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        TrainConfig.load(path)
+    path.write_text(json.dumps({"bcd": {"epochs": 2, "lr": 1}}))
+    cfg = TrainConfig.load(path)
+    assert cfg["bcd"]["epochs"] == 2 and cfg["bcd"]["lr"] == 1.0 and cfg["shape"]["latent"] == 16
+
+
+def test_shipped_configs_are_valid():
+    from pathlib import Path
+    import ghum_dr.train
+    for path in (Path(ghum_dr.train.__file__).parent / "configs").glob("*.json"):
+        TrainConfig.load(path)
