@@ -3,7 +3,7 @@
 Usage (from the repository root)::
 
     /tmp/venv/bin/python benchmarks/bench_prior.py --out benchmarks/results
-    /tmp/venv/bin/python benchmarks/bench_prior.py --out /tmp/r --skip fits photos   # speed only
+    /tmp/venv/bin/python benchmarks/bench_prior.py --out /tmp/r --skip fits recovery photos   # speed only
 
 Writes ``OUT/prior.json``. Sections:
 
@@ -16,6 +16,10 @@ Writes ``OUT/prior.json``. Sections:
   ``bench_fit.py`` (keypoints + silhouette, default FitConfig) and its keypoint-only
   variant, fitted with no pose prior, the Gaussian prior and the flow prior (latent
   space): mean body-joint error (no alignment), IoU, time.
+- ``recovery``: keypoint-only monocular recovery with two kinds of ground truth,
+  independent Gaussian angles (the family of ``tests/test_fit.py``) and held-out mocap
+  frames (:func:`recovery_truth`), fitted with no prior, the Gaussian prior, the flow
+  prior in latent space and the flow prior on ambient angles (``pose_latent=False``).
 - ``training``: copied from ``--training-report`` (held-out log-likelihood of the flows and
   the diagonal-Gaussian / GMM baselines, training time).
 - ``photos``: the real photos of ``bench_real_photos.py`` fitted with the flow prior;
@@ -149,6 +153,78 @@ def bench_fits() -> dict:
     return res
 
 
+#: Pose priors compared in the recovery section (FitConfig overrides).
+RECOVERY_PRIORS = {"none": dict(w_pose_prior=0.0), "gaussian": dict(pose_prior="gaussian"),
+                   "flow": dict(pose_prior="flow"),
+                   "flow_angles": dict(pose_prior="flow", pose_latent=False)}
+
+
+def recovery_truth(model, kind: str, k: int):
+    """Truth Params of recovery case ``k`` (0, 1, ...) of ``kind``:
+
+    - 'gaussian': ``model.sample(seed=3 + k, pose_scale=0.12)`` (independent Gaussian angles
+      around the A-pose, the truth family of ``tests/test_fit.py``; k = 0 is its case);
+    - 'mocap': the same shape / expression, body angles from held-out mocap frame
+      ``k * len(test) // 4`` (``load_mocap_poses('test')``; walk, run, hop, dance, basketball
+      clips), hands from ``sample_hand_poses(seed=k)``, face zero.
+    Both get the monocular case's root rotation (yaw 20 deg) and translation."""
+    from ghum_dr.prior import load_mocap_poses, sample_hand_poses
+
+    p = model.sample(seed=3 + k, pose_scale=0.12, shape_scale=1.0, expression_scale=0.5)
+    if kind == "mocap":
+        test = load_mocap_poses("test")
+        theta = test[k * len(test) // 4].copy()
+        hands, _ = sample_hand_poses(1, seed=k, skeleton=model.skeleton)
+        hand_dofs = np.concatenate([model.skeleton.group_dofs("hand_l"), model.skeleton.group_dofs("hand_r")])
+        theta[hand_dofs] = hands[0, hand_dofs]
+        p.theta[0] = model.skeleton.clamp(theta)
+    elif kind != "gaussian":
+        raise ValueError(f"kind must be 'gaussian' or 'mocap', got {kind!r}.")
+    p.theta[0, :3] = [0.05, np.radians(20), 0.0]
+    p.translation[0] = [0.05, 0.0, 0.1]
+    return p
+
+
+def bench_recovery(cases: int = 4, size: int = 128) -> dict:
+    """Monocular keypoint-only recovery (MediaPipe-pose 2D keypoints of one 128 px view,
+    the camera of ``bench_fit.synthetic_case``), default FitConfig, for both truth kinds
+    of :func:`recovery_truth` and every prior of :data:`RECOVERY_PRIORS`."""
+    import ghum_dr
+    from bench_fit import metrics
+    from ghum_dr.fit import FitConfig, FitTargets, fit
+    from ghum_dr.keypoints import keypoints_numpy
+    from ghum_dr.scenes import look_at
+
+    model = ghum_dr.load("ghum")
+    a = np.radians(15)
+    eye = np.array([0.0, 0.1, 0.0]) + 3.4 * np.array([np.sin(a), 0.05, np.cos(a)])
+    cam = look_at(eye, [0.0, 0.05, 0.05], width=size, height=size, fov_y_deg=30)
+    res = {}
+    for kind in ("gaussian", "mocap"):
+        res[kind] = []
+        for k in range(cases):
+            p = recovery_truth(model, kind, k)
+            out = model(p)
+            pts = cam.project(keypoints_numpy(model, out, "mediapipe_pose")[0])
+            targets = [FitTargets(camera=cam, keypoints={"mediapipe_pose": (pts, np.ones(len(pts)))},
+                                  name="cam0")]
+            row = {"case": k, "truth_body_log_prob": _body_log_prob(p.theta[0])}
+            for name, kw in RECOVERY_PRIORS.items():
+                r = fit(model, targets, FitConfig(progress=False, **kw))
+                m = metrics(model, r, p, out)
+                m["body_log_prob"] = _body_log_prob(r.params.theta[0])
+                row[name] = m
+                print(f"  {kind:8s} case {k} prior {name:11s}: joint error {m['joint_error_mm']:6.1f} mm "
+                      f"(aligned {m['joint_error_translation_aligned_mm']:5.1f}), log p "
+                      f"{m['body_log_prob']:6.1f} (truth {row['truth_body_log_prob']:6.1f}), "
+                      f"init {m['chosen_init']}, {m['seconds']:.0f} s", flush=True)
+            res[kind].append(row)
+    res["mean"] = {kind: {name: {key: float(np.mean([row[name][key] for row in res[kind]]))
+                                 for key in ("joint_error_mm", "joint_error_translation_aligned_mm")}
+                          for name in RECOVERY_PRIORS} for kind in ("gaussian", "mocap")}
+    return res
+
+
 def bench_photos(out: Path) -> dict:
     import ghum_dr
     from bench_real_photos import SKIER
@@ -213,7 +289,8 @@ def main(argv=None) -> int:
                                                    "cgspeed_original", "05_06.bvh"))
     ap.add_argument("--retarget-report", default=None, help="report.json of a dataset build")
     ap.add_argument("--training-report", default=None, help="prior_report.json of `ghum-dr prior train`")
-    ap.add_argument("--skip", nargs="*", default=[], choices=("flow", "retarget", "fits", "photos"))
+    ap.add_argument("--skip", nargs="*", default=[],
+                    choices=("flow", "retarget", "fits", "recovery", "photos"))
     args = ap.parse_args(argv)
     sys.path.insert(0, os.path.join(REPO, "benchmarks"))
 
@@ -229,10 +306,12 @@ def main(argv=None) -> int:
     previous = args.out / "prior.json"
     if previous.is_file():  # keep sections this run skips
         old = json.loads(previous.read_text())
-        report.update({k: old[k] for k in ("flow", "retarget", "training", "fits", "photos") if k in old})
+        report.update({k: old[k] for k in ("flow", "retarget", "training", "fits", "recovery", "photos")
+                       if k in old})
     sections = {"flow": lambda: bench_flow(args.repeats),
                 "retarget": lambda: bench_retarget(args.clip, args.retarget_report),
-                "fits": bench_fits, "photos": lambda: bench_photos(args.out)}
+                "fits": bench_fits, "recovery": bench_recovery,
+                "photos": lambda: bench_photos(args.out)}
     if args.training_report and Path(args.training_report).is_file():
         rep = json.loads(Path(args.training_report).read_text())
         report["training"] = {k: ({kk: vv for kk, vv in v.items() if kk != "history"}

@@ -151,6 +151,8 @@ def test_gestures_do_what_their_names_say(subject):
     assert np.linalg.norm(tips["point"][0]["index"] - palm("point")) > 0.07  # index stays out
     thumb_over = np.linalg.norm(tips["fist"][0]["thumb"] - tips["fist"][1][skeleton.index("middle_2_l")])
     assert thumb_over < 0.035                                          # thumb tucked over fingers
+    from ghum_dr.prior.hand_poses import POSES
+    assert poses.GESTURES is POSES  # one table: the world poses hands from the prior's library
     right = poses.gesture_pose("fist", "r")
     np.testing.assert_allclose(skeleton.mirror_theta(right), poses.gesture_pose("fist", "l"), atol=1e-12)
     assert not skeleton.violations(right)

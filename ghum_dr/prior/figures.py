@@ -4,8 +4,11 @@
 
 writes ``prior_samples.png`` (shape ~ N(0, I), body + hand poses from the flows, face
 expression ~ N(0, 0.5^2), facing the camera), ``prior_hands.png`` (left-hand close-ups of
-hand-flow samples, the hand mesh alone, seen from the thumb side and below) and ``prior_mocap.png`` (retargeted held-out mocap frames, for
-comparison with the samples).
+hand-flow samples, the hand mesh alone, seen from the front and below, where the thumb
+and the finger pads show),
+``prior_hand_library.png`` (the 14 named poses of the synthetic hand-pose library the
+hand flow is trained on, left hand, same view, labelled) and ``prior_mocap.png``
+(retargeted held-out mocap frames, for comparison with the samples).
 """
 from __future__ import annotations
 
@@ -64,9 +67,28 @@ def render_hands(model, theta, size):
     tiles = []
     for i in range(len(theta)):
         v = out.vertices.numpy()[i]
-        tiles.append(render_shaded(v, hand_faces, _frame(v[mask], size, fov=30, azimuth=90, elevation=-20),
+        tiles.append(render_shaded(v, hand_faces, _frame(v[mask], size, fov=30, azimuth=0, elevation=-30),
                                    spp=16, seed=i))
     return tiles
+
+
+def _label(tile, text):
+    import cv2
+
+    tile = np.ascontiguousarray(tile)
+    scale = tile.shape[0] / 256
+    cv2.putText(tile, text, (int(6 * scale), int(20 * scale)), cv2.FONT_HERSHEY_SIMPLEX,
+                0.55 * scale, (0.0,) * tile.shape[2], max(1, int(round(scale))), cv2.LINE_AA)
+    return tile
+
+
+def render_hand_library(model, size):
+    """Labelled tiles of every pose of :func:`ghum_dr.prior.hand_pose_library` (left hand)."""
+    from ghum_dr.prior import hand_pose_library
+
+    library = hand_pose_library(model.skeleton, side="l")
+    tiles = render_hands(model, np.stack(list(library.values())), size)
+    return [_label(t, name) for t, name in zip(tiles, library)]
 
 
 def main(argv=None) -> int:
@@ -88,6 +110,8 @@ def main(argv=None) -> int:
     hand_dofs = model.skeleton.group_dofs("hand_l")
     hands[:, hand_dofs] = prior.sample(8, seed=args.seed + 1)[:, hand_dofs]
     paths.append(save_png(args.out / "prior_hands.png", _grid(render_hands(model, hands, args.size), 4)))
+    paths.append(save_png(args.out / "prior_hand_library.png",
+                          _grid(render_hand_library(model, args.size), 7)))
     mocap = load_mocap_poses("test")
     pick = np.random.default_rng(args.seed).choice(len(mocap), 8, replace=False)
     paths.append(save_png(args.out / "prior_mocap.png",

@@ -2,7 +2,7 @@
 
 :func:`pose_source` returns None for ``"model"`` (angles come with
 :meth:`GhumModel.sample`), else a callable ``rng -> theta (n_dofs,)`` radians drawn from
-:mod:`ghum_dr.prior` (engineer P's package):
+:mod:`ghum_dr.prior`:
 
 - ``"flow"``: :func:`ghum_dr.prior.sample_poses` — body and both hands from the shipped
   normalizing flows at ``pose.temperature`` (root rotation zero).

@@ -9,8 +9,9 @@ posing, like MakeHuman does). Sources:
   capped at 180 deg), the spine and neck at half that and the legs at 0.6 of it (mostly
   standing poses, as a body scanner sees them), a random gesture on each hand and
   small eye/jaw motion; root rotation only about the vertical axis.
-- :func:`gesture_pose`: the named hand gestures of :data:`GESTURES` (fist, spread,
-  cylinder grasp, pinch, point, relaxed) with per-finger jitter.
+- :func:`gesture_pose`: the named hand gestures of :data:`GESTURES` (the kinematic
+  prior's hand-pose library ``ghum_dr.prior.hand_poses.POSES``: flat, relaxed, spread,
+  fist, point, pinch, grasps, ...) with per-angle jitter.
 - :func:`random_expression`: 2-5 face units with random intensities.
 - :func:`mocap_poses` / :func:`mocap_pose`: retargeted CMU frames shipped by
   ``ghum_dr.prior`` (else None; the generator then plans random poses instead), turned to
@@ -21,36 +22,18 @@ from __future__ import annotations
 import numpy as np
 
 from ghum_dr.kinematics import Skeleton, load_skeleton
+from ghum_dr.prior.hand_poses import POSES as HAND_POSES, left_hand_theta
 from ghum_dr.template import makehuman as mh
 
-FINGERS = ("index", "middle", "ring", "pinky")
-
-# Hand gestures in degrees, left-hand convention (the right hand is the mirror image:
-# same x angles, negated y/z). Finger flexion is -x (MCP, PIP, DIP); MCP abduction is y,
-# positive towards the thumb side on the left hand. Thumb: thumb_1 (CMC) x, y; thumb_2
-# (MCP) x, y; thumb_3 (IP) x (opposition across the palm is +x, -y at thumb_1). A finger
-# name key overrides the common "fingers" curl for that finger. Thumb angles of pinch, fist
-# and grasp from a grid search on the template (thumb tip to index tip 1 cm, over the
-# middle phalanges 2 cm, opposing the fingers); see docs/world.md.
-GESTURES: dict[str, dict] = {
-    "relaxed": {"fingers": (-15, -25, -15), "spread": (0, 0, 0, 0), "thumb": (10, -10, -10, 0, -10)},
-    "fist": {"fingers": (-85, -100, -70), "spread": (0, 0, 0, 0), "thumb": (30, -40, 10, 0, 10)},
-    "spread": {"fingers": (10, 0, 0), "spread": (15, 4, -8, -18), "thumb": (-30, 30, 5, 0, 5)},
-    "grasp": {"fingers": (-45, -60, -35), "spread": (3, 0, -3, -6), "thumb": (35, -35, 0, 0, -40)},
-    "pinch": {"fingers": (-70, -90, -60), "spread": (0, 0, 0, 0), "thumb": (40, -20, -20, 0, -70),
-              "index": (-40, -50, -30)},
-    "point": {"fingers": (-85, -100, -70), "spread": (0, 0, 0, 0), "thumb": (30, -40, 10, 0, 10),
-              "index": (0, 0, 0)},
-}
+# The hand gestures are the kinematic prior's hand-pose library (one table for the world
+# and the hand prior's training data): names -> (curls, spread, thumb) in degrees, left
+# hand; see ghum_dr/prior/hand_poses.py for the conventions and the measured contacts.
+GESTURES = HAND_POSES
 EXCLUDED_FACE_UNITS = ("eyeLook",)  # gaze is the eye joints' job, as in the GHUM template
 
 
 def neutral_pose(skeleton: Skeleton | None = None) -> np.ndarray:
     return np.zeros((skeleton or load_skeleton()).n_dofs)
-
-
-def _set(theta, skeleton, joint, axis, degrees):
-    theta[skeleton.dof_index(joint, axis)] = np.radians(degrees)
 
 
 def gesture_pose(name: str, side: str, rng: np.random.Generator | None = None,
@@ -66,18 +49,8 @@ def gesture_pose(name: str, side: str, rng: np.random.Generator | None = None,
         raise ValueError(f"unknown gesture {name!r}; choose from {sorted(GESTURES)}.")
     if side not in ("l", "r"):
         raise ValueError(f"side must be 'l' or 'r', got {side!r}.")
-    g = GESTURES[name]
     out = neutral_pose(skeleton) if theta is None else np.array(theta, float)
-    hand = np.zeros_like(out)
-    for k, finger in enumerate(FINGERS):
-        angles = g.get(finger, g["fingers"])  # per-finger override, else the common curl
-        for seg, a in zip((1, 2, 3), angles):
-            _set(hand, skeleton, f"{finger}_{seg}_l", "x", a)
-        _set(hand, skeleton, f"{finger}_1_l", "y", g["spread"][k])
-    t = g["thumb"]
-    for (joint, axis), a in zip((("thumb_1_l", "x"), ("thumb_1_l", "y"), ("thumb_2_l", "x"),
-                                 ("thumb_2_l", "y"), ("thumb_3_l", "x")), t):
-        _set(hand, skeleton, joint, axis, a)
+    hand = left_hand_theta(name, skeleton)
     dofs = skeleton.group_dofs("hand_l")
     if rng is not None and jitter_deg > 0:
         hand[dofs] += np.radians(jitter_deg) * rng.standard_normal(len(dofs))
