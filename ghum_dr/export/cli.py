@@ -6,9 +6,6 @@
 PARAMS.npz is a ``ghum_dr.params/1`` file (``Params.save``; what fit, synth and train
 write). Row ``--index`` gives the shape, expression and the pose of the nodes; with
 ``--animate`` every row becomes a keyframe (the rows must share one shape).
-
-Wiring (in ``ghum_dr/cli.py``): ``add_export_command(commands)`` and
-``run_export_command(args)`` for ``args.command == "export"``.
 """
 from __future__ import annotations
 

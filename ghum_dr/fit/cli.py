@@ -2,7 +2,8 @@
 
     ghum-dr fit IMAGE [IMAGE ...] [--keypoints K.json ...] [--masks M.png ...]
                 [--cameras C.json] [--model ghum] [--out DIR] [--size 256] [--iterations N]
-                [--optimizer lbfgsb|adam] [--inits INIT ...] [--seed S] [--quiet]
+                [--optimizer lbfgsb|adam] [--inits INIT ...] [--pose-prior gaussian|flow]
+                [--seed S] [--quiet]
 
 One image = a monocular fit; several images = one person seen by calibrated cameras at the
 same instant (``--cameras`` is then required, one camera per image in order). Keypoints
@@ -11,14 +12,6 @@ order; where either is missing the image is run through MediaPipe
 (:func:`ghum_dr.fit.detect.detect_person`). Without ``--cameras`` a single image gets
 :func:`ghum_dr.fit.inputs.default_camera`. Everything is loaded and validated before the fit
 starts, and outputs are written only after it succeeds (each file atomically).
-
-Wiring (in ``ghum_dr/cli.py``)::
-
-    from ghum_dr.fit.cli import add_fit_command, run_fit_command
-    add_fit_command(commands)                  # after the other add_parser calls
-    ...
-    elif args.command == "fit":
-        return run_fit_command(args)
 """
 from __future__ import annotations
 

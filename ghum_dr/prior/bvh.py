@@ -24,6 +24,8 @@ import os
 
 import numpy as np
 
+from ghum_dr.kinematics import axis_rotation
+
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 #: Rotations that turn a file's up axis into the toolkit's +Y (right-handed).
@@ -89,7 +91,7 @@ class Motion:
                 if name in POSITION_CHANNELS:
                     trans[:, k, POSITION_CHANNELS.index(name)] += v
                 else:
-                    rot[:, k] = rot[:, k] @ _axis_rotation(ROTATION_CHANNELS.index(name), np.radians(v))
+                    rot[:, k] = rot[:, k] @ axis_rotation(ROTATION_CHANNELS.index(name), np.radians(v))
         return rot, trans
 
     def global_transforms(self):
@@ -119,18 +121,6 @@ class Motion:
         ends = {k: (pos[:, k] + np.einsum("fij,j->fi", rot[:, k], off)) @ turn.T
                 for k, off in self.end_offsets.items()}
         return out, ends
-
-
-def _axis_rotation(axis: int, angle: np.ndarray) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    out = np.zeros(np.shape(angle) + (3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    out[..., axis, axis] = 1
-    out[..., i, i] = c
-    out[..., j, j] = c
-    out[..., i, j] = -s
-    out[..., j, i] = s
-    return out
 
 
 class _Tokens:

@@ -9,14 +9,6 @@
 clip); ``train`` writes ``DIR/prior_body_flow.npz``, ``DIR/prior_hand_flow.npz``,
 ``DIR/prior_report.json`` and loss curves (resumable from checkpoints); ``--install``
 copies the flows (and, with ``--dataset``, the dataset) into ``ghum_dr/assets``.
-
-Wiring (in ``ghum_dr/cli.py``)::
-
-    from ghum_dr.prior.cli import add_prior_command, run_prior_command
-    add_prior_command(commands)
-    ...
-    if args.command == "prior":
-        return run_prior_command(args)
 """
 from __future__ import annotations
 

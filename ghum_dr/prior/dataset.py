@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from ghum_dr.io import atomic_path, commit
 
@@ -68,7 +69,7 @@ def build_pose_dataset(bvh_paths, out_dir, model=None, config=None, dedupe_deg: 
     paths = sorted(map(str, bvh_paths))
     if not paths:
         raise ValueError("no BVH files given.")
-    bar = _tqdm()(paths, desc="retarget", disable=not progress)
+    bar = tqdm(paths, desc="retarget", disable=not progress)
     summaries = []
     for path in bar:
         name = clip_name(path)
@@ -151,10 +152,3 @@ def load_mocap_poses(split: str | None = None) -> np.ndarray:
     return data["theta"][data["split"][data["clip"]] == split]
 
 
-def _tqdm():
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover
-        def tqdm(it, **_):
-            return it
-    return tqdm

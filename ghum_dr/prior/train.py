@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from ghum_dr import backend  # noqa: F401
 import drjit as dr  # noqa: E402
@@ -157,7 +158,7 @@ def train_flow(flow: Flow, train: np.ndarray, val: np.ndarray, out_dir, steps: i
             best = (meta["best_val_nll"], {k[5:]: z[k] for k in z.files if k.startswith("best.")})
     b1, b2, eps = 0.9, 0.999, 1e-8
     end = steps if stop_at is None else min(steps, int(stop_at))
-    bar = _tqdm()(range(start, end), desc="train flow", disable=not progress,
+    bar = tqdm(range(start, end), desc="train flow", disable=not progress,
                   initial=start, total=steps)
     t0 = time.perf_counter()
     running = []
@@ -243,13 +244,6 @@ def _loss_curve(path, history):
     commit(tmp, final)
 
 
-def _tqdm():
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover
-        def tqdm(it, **_):
-            return it
-    return tqdm
 
 
 # ============================================================================ the two priors

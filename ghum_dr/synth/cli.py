@@ -7,14 +7,6 @@
 local Ray (no address) or the cluster at ADDRESS (``auto``, ``host:port``, ``ray://...``).
 Files are the same whichever way they are rendered. A folder that already holds a dataset
 needs ``--resume`` (continue; skips finished samples) or ``--overwrite``.
-
-Wiring (in ``ghum_dr/cli.py``)::
-
-    from ghum_dr.synth.cli import add_synth_command, run_synth_command
-    add_synth_command(commands)
-    ...
-    if args.command == "synth":
-        return run_synth_command(args)
 """
 from __future__ import annotations
 

@@ -7,14 +7,6 @@ about a minute on synthetic data; ``full.json`` trains the shipped models on the
 world). Rerunning with the same ``out`` resumes (finished stages are read back, block
 coordinate descent continues from its last checkpoint). ``--install`` copies the trained
 assets into the package (``ghum_dr/assets/trained_<model>[_pca].npz``).
-
-Wiring (in ``ghum_dr/cli.py``)::
-
-    from ghum_dr.train.cli import add_train_command, run_train_command
-    add_train_command(commands)
-    ...
-    if args.command == "train":
-        return run_train_command(args)
 """
 from __future__ import annotations
 
