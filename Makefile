@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 export DRJIT_CACHE_DIR ?= $(CURDIR)/.cache/drjit
 export GHUM_DR_CACHE ?= $(HOME)/.cache/ghum_dr
 
-.PHONY: setup demo test test-fast bench assets clean
+.PHONY: setup demo test test-fast bench bench-all assets clean
 
 setup: $(VENV)/.installed
 
@@ -25,6 +25,14 @@ test-fast: setup
 bench: setup
 	$(BIN)/python benchmarks/bench_model.py --out benchmarks/results
 	$(BIN)/python benchmarks/bench_fit.py --out benchmarks/results
+
+# Every benchmark (tens of minutes on 2 cores; bench_register needs a world in out/world)
+bench-all: bench
+	$(BIN)/python benchmarks/bench_world.py --out benchmarks/results
+	$(BIN)/python benchmarks/bench_synth.py --out benchmarks/results
+	$(BIN)/python benchmarks/bench_prior.py --out benchmarks/results
+	$(BIN)/python benchmarks/bench_train.py --out benchmarks/results
+	$(BIN)/python benchmarks/bench_register.py --out benchmarks/results --world out/world
 
 assets: setup
 	$(BIN)/python -m ghum_dr.template.build
