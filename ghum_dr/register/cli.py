@@ -11,13 +11,11 @@ whose ``registration.npz`` and ``metrics.json`` exist and are newer than the sca
 skipped (resumable; a regenerated world item is registered again); ``--limit``
 bounds the number registered in one call (chunks under a time budget).
 
-Coloured scans (bodies and close-ups) get landmarks detected on Mitsuba renders (MediaPipe,
-:mod:`ghum_dr.register.landmarks`; ``--no-detect`` turns it off); scans without colour are
-registered by ICP alone, or with supplied landmarks. Landmarks JSON (optional, metres): ``{"joints": {"wrist_l": [x, y, z], ...},
+Scans get landmarks detected on Mitsuba renders (MediaPipe, :mod:`ghum_dr.register.landmarks`;
+``--no-detect`` turns it off); scans without colour are rendered uniformly grey (shading
+only); when nothing is detected they are registered by ICP alone, or with supplied landmarks.
+Landmarks JSON (optional, metres): ``{"joints": {"wrist_l": [x, y, z], ...},
 "surface": {"<model landmark name>": [x, y, z], ...}}``.
-
-Wiring (in ``ghum_dr/cli.py``): ``add_register_command(commands)`` and
-``run_register_command(args)`` for ``args.command == "register"``.
 """
 from __future__ import annotations
 
@@ -31,6 +29,9 @@ HELP = "register the template to scans (ICP + ACAP), single files or a scan worl
 # A registration whose scan still sits this far from the mesh did not find a person.
 NOT_A_PERSON_CHAMFER_MM = 25.0
 NOT_A_PERSON_OUTLIERS = 0.3
+# Bumped when the solver changes results: batch mode redoes items registered by another.
+# 3: landmark-driven articulated pose starts (+ the rigid one) + landmark outlier rejection.
+SOLVER_VERSION = 3
 
 
 def add_register_command(subparsers) -> argparse.ArgumentParser:
@@ -110,13 +111,28 @@ def load_landmarks(path, model):
     return out
 
 
-def detect_landmarks(scan, args, model, out_dir, kind):
+def detect_landmarks(scan, args, model, out_dir, kind, scan_path=None):
     """Landmark capture for a coloured scan of ``kind``: writes landmarks.json/.png; returns
-    Landmarks, or None (with the reason printed) when they cannot be detected."""
-    from ghum_dr.register.landmarks import NoLandmarksError, capture_landmarks, landmark_picture
+    Landmarks, or None (with the reason printed) when they cannot be detected. A
+    ``landmarks.json`` already in ``out_dir`` and newer than ``scan_path`` is reused (the
+    renders + detection are most of a registration's time; re-registering keeps them)."""
+    from ghum_dr.register.landmarks import NoLandmarksError, ScanLandmarks, capture_landmarks, landmark_picture
 
     if args.no_detect:
         return None
+    cached = out_dir / "landmarks.json"
+    if (scan_path is not None and cached.is_file() and Path(scan_path).is_file()
+            and cached.stat().st_mtime >= Path(scan_path).stat().st_mtime):
+        return ScanLandmarks.load(cached).for_model(model)
+    if scan.colors is None:
+        # shading alone often shows a person to MediaPipe (statues, untextured scans)
+        import dataclasses
+
+        import numpy as np
+
+        print("  landmarks: the scan has no colours; detecting on uniformly grey shaded renders.",
+              file=sys.stderr)
+        scan = dataclasses.replace(scan, colors=np.full((len(scan.points), 3), 0.7))
     try:
         found, extras = capture_landmarks(scan, views_per_radius=args.views, keep_images=True, kind=kind)
     except NoLandmarksError as exc:
@@ -134,12 +150,12 @@ def _register_file(path, args, model, landmarks):
 
     start = time.perf_counter()
     scan = load_scan(path)
-    clean, _ = prepare_scan(scan, kind=args.kind, units=args.units)
+    clean, scan_report = prepare_scan(scan, kind=args.kind, units=args.units)
     if landmarks is None:
-        landmarks = detect_landmarks(clean, args, model, args.out / Path(path).stem, args.kind)
+        landmarks = detect_landmarks(clean, args, model, args.out / Path(path).stem, args.kind, path)
     reg = register_scan(clean, model, kind=args.kind, landmarks=landmarks)
     metrics = save_registration(args.out / Path(path).stem, reg, model, clean.points,
-                                extra={"scan": str(path)})
+                                extra={"scan": str(path), "unit_scale": scan_report["unit_scale"]})
     check_person(metrics, str(path))
     if not args.quiet:
         print(f"{path}: ICP {metrics['all']['icp_mm']:.2f} mm, Chamfer {metrics['all']['chamfer_mm']:.2f} mm, "
@@ -169,12 +185,13 @@ def _run_world(args, model) -> int:
         truth = item.load_truth()
         truth_vertices = truth.ghum_vertices if model.name == "ghum" else truth.ghuml_vertices
         scan = Scan(s.points, s.normals, s.colors, s.faces)
-        landmarks = detect_landmarks(scan, args, model, args.out / item.id, item.kind)
+        landmarks = detect_landmarks(scan, args, model, args.out / item.id, item.kind, item.scan_path)
         reg = register_scan(scan, model, kind=item.kind, landmarks=landmarks)
         metrics = save_registration(args.out / item.id, reg, model, s.points, truth_vertices,
                                     extra={"item": item.id, "subject": item.subject, "kind": item.kind,
                                            "pose_kind": item.pose_kind, "split": item.split,
-                                           "n_landmarks": 0 if landmarks is None else len(landmarks)})
+                                           "n_landmarks": 0 if landmarks is None else len(landmarks),
+                                           "solver_version": SOLVER_VERSION})
         region = "all" if item.kind == "body" else item.kind
         manifest["items"][item.id] = {"subject": item.subject, "kind": item.kind, "pose_kind": item.pose_kind,
                                       "split": item.split, "seconds": round(time.perf_counter() - start, 1),
@@ -191,8 +208,14 @@ def _run_world(args, model) -> int:
 
 
 def _done(folder: Path, scan_path: Path | None = None) -> bool:
-    """Registered, and not older than the scan (a regenerated world is registered again)."""
+    """Registered by this ``SOLVER_VERSION``, and not older than the scan (a regenerated
+    world, or an improved solver, registers the item again)."""
     files = [folder / "registration.npz", folder / "metrics.json"]
     if not all(f.is_file() for f in files):
+        return False
+    try:
+        if json.loads(files[1].read_text()).get("solver_version") != SOLVER_VERSION:
+            return False
+    except ValueError:
         return False
     return scan_path is None or not Path(scan_path).is_file() or files[0].stat().st_mtime >= Path(scan_path).stat().st_mtime

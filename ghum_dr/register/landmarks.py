@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -86,6 +87,21 @@ class ScanLandmarks:
         path, tmp = atomic_path(path)
         tmp.write_text(json.dumps(self.to_json(), indent=1))
         return commit(tmp, path)
+
+    @classmethod
+    def load(cls, path) -> "ScanLandmarks":
+        """Read what :meth:`save` wrote (None entries back to NaN)."""
+        data = json.loads(Path(path).read_text())
+        if data.get("format") != "ghum_dr.landmarks/1":
+            raise ScanError(f"{path}: not a ghum_dr.landmarks/1 file")
+
+        def arr(values, shape):
+            return np.array([np.full(shape, np.nan) if v is None else v for v in values], float)
+
+        sets = {name: {"names": list(e["names"]), "kinds": np.array(e["kinds"]),
+                       "points": arr(e["points"], 3).reshape(-1, 3), "n_views": np.asarray(e["n_views"]),
+                       "rms_px": arr(e["rms_px"], ())} for name, e in data["sets"].items()}
+        return cls(sets, int(data["n_renders"]), int(data["n_detected"]))
 
     def count(self) -> dict:
         return {s: int(np.isfinite(e["points"]).all(1).sum()) for s, e in self.sets.items()}

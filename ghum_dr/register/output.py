@@ -8,6 +8,7 @@ import numpy as np
 
 from ghum_dr.io import atomic_path, commit, write_mesh
 from ghum_dr.register.metrics import registration_metrics, scan_distance_per_vertex, vertex_errors
+from ghum_dr.register.register import _region_mask
 
 
 def save_registration(out_dir, registration, model, scan_points, truth_vertices=None,
@@ -26,7 +27,10 @@ def save_registration(out_dir, registration, model, scan_points, truth_vertices=
         error, label = vertex_errors(registration.vertices, truth_vertices), "vertex error vs truth (mm)"
     else:
         error, label = scan_distance_per_vertex(registration.vertices, scan_points), "distance to scan (mm)"
-    heatmap_png(out / "heatmap.png", registration.vertices, error, label)
+    kind = registration.report.get("kind", "body")
+    shown = _region_mask(model, kind)     # a close-up's heatmap shows the region it scanned
+    heatmap_png(out / "heatmap.png", registration.vertices[shown], error[shown],
+                label if kind == "body" else f"{label}, {kind} region")
     write_mesh(out / "registered.ply", registration.vertices, model.faces)
     registration.save(out / "registration.npz")
     report = {"format": "ghum_dr.registration/1", "model": registration.model, "metrics": metrics,

@@ -70,10 +70,14 @@ class RegisterConfig:
     landmark_weight: float = 1e-3     # per landmark (m^2), relative to the mean ICP residual^2;
                                       # annealed with (gate / gate_start)^2, x landmark_late in stage 3
     landmark_late: float = 0.01
+    landmark_robust: float = 0.04     # Geman-McClure scale (m) of the landmark-only pose start
+    landmark_pose_prior: float = 1e-4  # its L2 on non-root angles, m^2 / rad^2
+    landmark_outlier: float = 0.08    # landmarks this far (m) from the aligned model are dropped
     pose_prior: float = 1e-8          # weak L2 on theta, rad^-2 (relative to the mean ICP residual^2, m^2)
     shape_prior: float = 1e-8         # L2 on beta_b (same scale)
     acap_weights: tuple = (1.0, 1.0, 1.0)   # (eq. 4, eq. 5, eq. 6) before scaling by edge length
     acap_stiffness: tuple = (1.0, 0.1, 0.02, 0.01)  # ACAP weight per round (annealed)
+    param_starts: int = 1             # stage-1 starts carried through stage 2 (best kept; 2 measured no better)
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
     seed: int = 0
 
@@ -401,30 +405,41 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     def rest_of(beta):
         return mean + np.tensordot(beta, basis, axes=1)
 
-    # Stage 1: root orientation and translation
+    # Stage 1: root orientation and translation (and a first pose from landmarks)
     t0 = time.perf_counter()
+    stage1_rest = rest_of if rest_prior is None else (lambda b: rest_prior)
     if init is not None:
-        theta = np.asarray(init["theta"], float).copy()
-        translation = np.asarray(init["translation"], float).copy()
-        beta = np.asarray(init.get("beta_b", np.zeros(model.n_shape)), float).copy()
-    elif rest_prior is not None:
-        theta, translation, beta = _initial_alignment(prob, lambda b: rest_prior, np.zeros(model.n_shape), history)
+        starts = [(0.0, np.asarray(init["theta"], float).copy(), np.asarray(init["translation"], float).copy())]
+        beta0 = np.asarray(init.get("beta_b", np.zeros(model.n_shape)), float).copy()
     else:
-        theta, translation, beta = _initial_alignment(prob, rest_of, np.zeros(model.n_shape), history)
+        starts = _initial_alignment(prob, stage1_rest, np.zeros(model.n_shape), history)
+        beta0 = np.zeros(model.n_shape)
     timings["align_s"] = time.perf_counter() - t0
 
-    # Stage 2: pose (+ shape space) fit
+    # Stage 2: pose (+ shape space) fit, from the best config.param_starts starts (the
+    # stage-1 score cannot always tell which articulated start ends in the right minimum)
     t0 = time.perf_counter()
     gates = np.geomspace(config.gate_start, config.gate_end, max(config.param_iterations, 1))
     free = np.arange(n_all)
-    if rest_prior is None:
-        theta, translation, beta = _lm_pose(prob, rest_of, theta, translation, beta, free, config.param_iterations,
-                                            lambda it: gates[it], True, basis, history, "param")
-        x0 = rest_of(beta)
-    else:
-        x0 = np.asarray(rest_prior, np.float64)
-        theta, translation, beta = _lm_pose(prob, lambda b: x0, theta, translation, beta, free,
-                                            config.param_iterations, lambda it: gates[it], True, None, history, "param")
+    all_landmarks = prob.landmarks
+    best = None
+    for k, (_, theta, translation) in enumerate(starts[:max(config.param_starts, 1)]):
+        prob.landmarks = all_landmarks
+        dropped = drop_landmark_outliers(prob, prob.art.pose(stage1_rest(beta0), theta, translation))
+        if rest_prior is None:
+            theta, translation, beta = _lm_pose(prob, rest_of, theta, translation, beta0, free,
+                                                config.param_iterations, lambda it: gates[it], True, basis,
+                                                history, "param")
+        else:
+            theta, translation, beta = _lm_pose(prob, stage1_rest, theta, translation, beta0, free,
+                                                config.param_iterations, lambda it: gates[it], True, None,
+                                                history, "param")
+        score = _truncated_chamfer(prob, prob.art.pose(stage1_rest(beta), theta, translation), config.gate_end)
+        history.append({"stage": "param_start", "start": k, "chamfer": score})
+        if best is None or score < best[0]:
+            best = (score, theta, translation, beta, prob.landmarks, dropped)
+    _, theta, translation, beta, prob.landmarks, n_dropped = best
+    x0 = rest_of(beta) if rest_prior is None else np.asarray(rest_prior, np.float64)
     timings["param_s"] = time.perf_counter() - t0
 
     # Stage 3: free-form ACAP rounds alternated with pose updates
@@ -453,13 +468,16 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     timings["total_s"] = time.perf_counter() - start
     return Registration(posed.vertices, rest.copy(), theta, translation, beta, A.copy(), model.name, history,
                         {"timings": timings, "scan": scan_report, "kind": kind,
-                         "n_landmarks": len(prob.landmarks)})
+                         "n_landmarks": len(prob.landmarks), "n_landmarks_dropped": n_dropped})
 
 
 def _initial_alignment(prob: _Problem, rest_fn, beta, history):
-    """Root rotation and translation. With >= 4 landmarks: the rigid (Kabsch) alignment of
-    the rest-pose landmarks to the targets; otherwise 4 root yaw starts (0, 90, 180, -90
-    degrees). Each start is refined by rigid LM; the lowest truncated Chamfer wins."""
+    """Root rotation, translation and (with landmarks) a first pose. With >= 4 landmarks:
+    the rigid (Kabsch) alignment of the rest-pose landmarks to the targets, turned by 0,
+    90, 180, -90 degrees about the vertical, each followed by the robust landmark-only
+    articulated pose (:func:`_landmark_pose`), plus the rigid Kabsch start unposed;
+    otherwise 4 root yaw starts. Each start is refined by rigid LM on the ICP terms.
+    Returns [(truncated Chamfer, theta, translation)] best first."""
     from scipy.spatial.transform import Rotation
 
     c = prob.config
@@ -475,9 +493,15 @@ def _initial_alignment(prob: _Problem, rest_fn, beta, history):
                                 ).reshape(-1, 3)
         R = _kabsch(source, target)
         frame = prob.art.frames[0]
-        theta = zero.copy()
-        theta[root_dofs] = Rotation.from_matrix(frame.T @ R @ frame).as_euler("XYZ")
-        starts.append(theta)
+        base = Rotation.from_matrix(frame.T @ R @ frame)
+        # Kabsch on landmarks of a strongly posed body (crouch, twist) can be far off in
+        # yaw: also start from it turned about the vertical by +-90 and 180 degrees
+        up = frame.T @ np.array([0.0, 1.0, 0.0])
+        for yaw in (0.0, 0.5 * np.pi, np.pi, -0.5 * np.pi):
+            theta = zero.copy()
+            theta[root_dofs] = (Rotation.from_rotvec(yaw * up) * base).as_euler("XYZ")
+            starts.append((theta, True))
+        starts.append((starts[0][0], False))   # the rigid start alone: landmark noise can bend a mild pose wrongly
     else:
         axes = prob.art.dof_axes(posed0)[root_dofs]
         yaw_dof = root_dofs[np.argmax(np.abs(axes[:, 1]))]
@@ -485,15 +509,17 @@ def _initial_alignment(prob: _Problem, rest_fn, beta, history):
         for yaw in (0.0, 0.5 * np.pi, np.pi, -0.5 * np.pi):
             theta = zero.copy()
             theta[yaw_dof] = yaw * sign
-            starts.append(theta)
+            starts.append((theta, False))
     free = np.concatenate([root_dofs, s.n_dofs + np.arange(3)])
     region = prob.region
-    best = None
-    for theta in starts:
+    best = []
+    for theta, articulated in starts:
         theta = np.clip(theta, prob.lower, prob.upper)
         posed = prob.art.pose(rest, theta, np.zeros(3))
         if len(prob.landmarks) >= 4:
             translation = (target - _landmark_points(prob, posed)).mean(0)
+            if articulated:
+                theta, translation = _landmark_pose(prob, rest, theta, translation)
         else:
             translation = prob.scan.points.mean(0) - posed.vertices[region].mean(0)
         theta, translation, _ = _lm_pose(prob, rest_fn, theta, translation, beta, free, c.init_iterations,
@@ -501,9 +527,60 @@ def _initial_alignment(prob: _Problem, rest_fn, beta, history):
         cost = _truncated_chamfer(prob, prob.art.pose(rest, theta, translation), c.gate_start)
         history.append({"stage": "align", "root_deg": np.degrees(theta[root_dofs]).round(1).tolist(),
                         "cost": float(cost)})
-        if best is None or cost < best[0]:
-            best = (cost, theta, translation)
-    return best[1], best[2], beta
+        best.append((cost, theta, translation))
+    return sorted(best, key=lambda entry: entry[0])
+
+
+def _landmark_pose(prob: _Problem, rest, theta, translation, iterations: int = 20):
+    """Articulated pose from the landmarks alone (robust, under joint limits): LM over all
+    angles and the translation on Geman-McClure-reweighted landmark residuals (scale
+    annealed 0.5 m -> ``config.landmark_robust``) plus an L2 pull of the non-root angles to zero
+    (``config.landmark_pose_prior``, m^2 / rad^2). Gives the ICP stages a start near the
+    right limb configuration, which rigid alignment alone does not for posed bodies."""
+    c = prob.config
+    free = np.arange(prob.n_dofs + 3)
+    prior = np.zeros(len(free))
+    prior[prob._prior_dofs()] = c.landmark_pose_prior
+    lam = 1e-2
+    # the robust scale is annealed: a limb far from its landmarks (a crouch started from
+    # the straight rest pose is 0.5 m off) must pull before outliers are down-weighted
+    scales = np.geomspace(0.5, c.landmark_robust, iterations)
+
+    def cost_of(posed, th, w):
+        r = prob.landmark_residuals(posed).reshape(-1, 3)
+        return float(np.sum(w * (r ** 2).sum(1)) + np.sum(prior[:prob.n_dofs] * th ** 2))
+
+    for it in range(iterations):
+        posed = prob.art.pose(rest, theta, translation)
+        r = prob.landmark_residuals(posed)
+        w = _geman_mcclure(np.linalg.norm(r.reshape(-1, 3), axis=1), scales[it])
+        J = _landmark_jacobian(prob, posed, rest, free, None)
+        W = np.repeat(w, 3)
+        H = J.T @ (W[:, None] * J) + np.diag(prior)
+        g = J.T @ (W * r) + prior * np.concatenate([theta, translation])
+        cost = cost_of(posed, theta, w)
+        for _ in range(6):
+            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
+            t_new, tr_new, _ = _apply(theta, translation, None, free, step, len(free), prob)
+            if cost_of(prob.art.pose(rest, t_new, tr_new), t_new, w) < cost:
+                theta, translation, lam = t_new, tr_new, max(lam / 3, 1e-6)
+                break
+            lam *= 10
+    return theta, translation
+
+
+def drop_landmark_outliers(prob: _Problem, posed: Posed) -> int:
+    """Remove landmarks farther than ``config.landmark_outlier`` (and 3x the median) from
+    the aligned model: mis-detections (a hand on the wrong side, a swapped knee) would
+    otherwise pull the ICP stages into a wrong minimum. Returns how many were dropped."""
+    if not len(prob.landmarks):
+        return 0
+    r = np.linalg.norm(prob.landmark_residuals(posed).reshape(-1, 3), axis=1)
+    keep = r <= max(prob.config.landmark_outlier, 3 * float(np.median(r)))
+    n_s = len(prob.landmarks.surface)
+    prob.landmarks = Landmarks([e for e, k in zip(prob.landmarks.surface, keep[:n_s]) if k],
+                               [e for e, k in zip(prob.landmarks.joints, keep[n_s:]) if k])
+    return int((~keep).sum())
 
 
 def _landmark_points(prob: _Problem, posed: Posed) -> np.ndarray:

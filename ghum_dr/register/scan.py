@@ -17,6 +17,10 @@ from scipy.spatial import cKDTree
 # Extent (largest bounding-box side, metres) a scan of each kind may have.
 EXTENT_RANGE = {"body": (0.7, 2.6), "head": (0.12, 0.9), "hand_l": (0.08, 0.6), "hand_r": (0.08, 0.6)}
 UNIT_SCALE = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}
+# Head anatomy for units="auto" on head scans (bounding boxes cannot tell a bust in
+# decimetres from a head in metres): on the GHUML mean rest shape, the narrowest horizontal
+# slice of the neck is NECK_DEPTH below the top of the head and NECK_WIDTH wide (m).
+NECK_DEPTH, NECK_WIDTH = 0.205, 0.107
 
 
 class ScanError(ValueError):
@@ -143,6 +147,14 @@ def prepare_scan(scan: Scan, kind: str = "body", units: str = "m", max_points: i
 def _unit_scale(points: np.ndarray, kind: str, units: str) -> float:
     extent = float(np.ptp(points, axis=0).max())
     lo, hi = EXTENT_RANGE[kind]
+    if units == "auto" and kind == "head":
+        estimate = head_scale(points)
+        if estimate is not None:
+            # a standard unit when within 15 %, else the estimated (odd) unit itself
+            for s in UNIT_SCALE.values():
+                if abs(np.log(estimate / s)) < np.log(1.15):
+                    return s
+            return estimate
     if units != "auto":
         if units not in UNIT_SCALE:
             raise ScanError(f"Unknown units {units!r}; expected 'auto' or one of {sorted(UNIT_SCALE)}.")
@@ -158,6 +170,35 @@ def _unit_scale(points: np.ndarray, kind: str, units: str) -> float:
             return s
     raise ScanError(f"Cannot detect the units of a {kind} scan {extent:.4g} units across: no unit in "
                     f"{sorted(UNIT_SCALE)} gives {lo}-{hi} m. Is it a {kind}?")
+
+
+def head_scale(points: np.ndarray, bins: int = 60) -> float | None:
+    """Metres per scan unit of an upright (Y up) head / head-and-shoulders scan, from its
+    neck: the narrowest horizontal slice (X width) between the widest slice of the head and
+    the bottom, compared with :data:`NECK_DEPTH` (below the top) and :data:`NECK_WIDTH`
+    (geometric mean of both ratios). None when no neck narrower than the head is found."""
+    y = points[:, 1]
+    top, span = float(y.max()), float(np.ptp(y))
+    edges = np.linspace(top, top - span, bins + 1)
+    width = np.full(bins, np.nan)
+    enough = max(6, len(points) // (5 * bins))     # a sparse slice would look narrow
+    for k in range(bins):
+        inside = (y <= edges[k]) & (y > edges[k + 1])
+        if inside.sum() >= enough:
+            width[k] = np.ptp(points[inside, 0])
+    depth = top - 0.5 * (edges[:-1] + edges[1:])
+    upper = np.flatnonzero(depth < 0.5 * span)
+    if not np.isfinite(width[upper]).any():
+        return None
+    head = upper[np.nanargmax(width[upper])]
+    below = np.arange(head + 1, bins)
+    below = below[np.isfinite(width[below])]
+    if len(below) < 2:
+        return None
+    neck = below[np.argmin(width[below])]
+    if neck == below[-1] or width[neck] > 0.8 * width[head]:
+        return None                     # no narrowing: not a head with a neck
+    return float(np.sqrt(NECK_DEPTH / depth[neck] * NECK_WIDTH / width[neck]))
 
 
 def estimate_normals(scan: Scan, k: int = 16) -> np.ndarray:

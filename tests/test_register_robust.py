@@ -1,0 +1,84 @@
+"""Robust registration starts: landmark-driven articulated pose, landmark outlier rejection,
+head-scan unit estimation, landmark JSON round trip."""
+import numpy as np
+import pytest
+
+from ghum_dr.register import RegisterConfig, Scan, prepare_scan
+from ghum_dr.register.register import Landmarks, _landmark_pose, _Problem, drop_landmark_outliers
+from ghum_dr.register.scan import head_scale
+
+
+def crouched_truth(model):
+    """A deep crouch (hips and knees ~1.9 rad, as in the world's failing mocap body)."""
+    theta = np.zeros(model.skeleton.n_dofs)
+    names = [model.skeleton.names[j] for j in model.skeleton.dof_joint]
+    for k, name in enumerate(names):
+        if name in ("hip_l", "hip_r") and model.skeleton.dof_axis[k] == 0:
+            theta[k] = -1.9
+        if name in ("knee_l", "knee_r") and model.skeleton.dof_axis[k] == 0:
+            theta[k] = 1.9
+    theta = np.clip(theta, *model.joint_limits)
+    assert np.abs(theta).max() > 1.5            # the limits allow the crouch
+    return theta, np.array([0.0, 0.45, 0.0])
+
+
+def test_landmark_pose_recovers_a_crouch_despite_outliers(ghuml, rng):
+    """Joint landmarks of a crouched body (+ 2 cm noise and two 40 cm mis-detections):
+    the landmark-only pose start puts the joints within a few cm from the straight rest
+    pose, and the outliers are then the landmarks dropped."""
+    theta, translation = crouched_truth(ghuml)
+    rest = np.asarray(ghuml.rest_vertices, np.float64)
+    scan = Scan(rest[::5] + [0, 1, 0], np.tile([0, 0, 1.0], (len(rest[::5]), 1)))
+    prob = _Problem(ghuml, prepare_scan(scan)[0], "body", None, RegisterConfig())
+    truth = prob.art.pose(rest, theta, translation)
+    used = [ghuml.skeleton.index(n) for n in ("hip_l", "hip_r", "knee_l", "knee_r", "ankle_l", "ankle_r",
+                                                "shoulder_l", "shoulder_r", "elbow_l", "elbow_r", "wrist_l",
+                                                "wrist_r", "head", "neck_lower", "toes_l", "toes_r")]
+    targets = truth.joints[used] + rng.normal(scale=0.02, size=(len(used), 3))
+    bad = [2, 9]
+    targets[bad] += [0.4, 0.0, 0.0]
+    prob.landmarks = Landmarks(joints=[(j, y) for j, y in zip(used, targets)])
+    theta0 = np.zeros_like(theta)
+    theta0[:3] = theta[:3]
+    start_error = np.linalg.norm(prob.art.pose(rest, theta0, translation).joints[used] - truth.joints[used], axis=1)
+    th, tr = _landmark_pose(prob, rest, theta0, translation + [0.05, 0.3, 0])
+    posed = prob.art.pose(rest, th, tr)
+    error = np.linalg.norm(posed.joints[used] - truth.joints[used], axis=1)
+    good = np.setdiff1d(np.arange(len(used)), bad)
+    assert start_error[good].max() > 0.3                 # the rest pose is far off
+    assert np.median(error[good]) < 0.04, error
+    assert drop_landmark_outliers(prob, posed) == 2
+    assert len(prob.landmarks) == len(used) - 2
+    assert all(not np.allclose(y, targets[b]) for _, y in prob.landmarks.joints for b in bad)
+
+
+@pytest.mark.parametrize("unit", [1.0, 0.048, 0.01])
+def test_head_units_from_the_neck(ghuml, unit):
+    """A head-and-shoulders crop of a sampled (not mean) body, in metres, in an odd unit
+    (the Lee Perry-Smith scan's ~4.8 cm) and in cm: the neck gives the scale within 15 %,
+    where the bounding box would call the 4.8 cm bust decimetres."""
+    import trimesh
+
+    p = ghuml.sample(seed=3, pose_scale=0.0)
+    mesh = trimesh.Trimesh(ghuml(p).vertices.numpy()[0].astype(np.float64), ghuml.faces, process=False)
+    v = trimesh.sample.sample_surface(mesh, 60000, seed=0)[0]       # dense, like a scan
+    bust = v[v[:, 1] > v[:, 1].max() - 0.36]
+    bust = bust[np.abs(bust[:, 0]) < 0.22]               # crop the arms like a bust
+    estimate = head_scale(bust / unit)
+    assert abs(np.log(estimate / unit)) < np.log(1.15), estimate
+    clean, report = prepare_scan(Scan(bust / unit), kind="head", units="auto")
+    assert abs(np.log(report["unit_scale"] / unit)) < np.log(1.15)
+    assert head_scale(np.random.default_rng(0).uniform(size=(20000, 3))) is None  # no neck in a box
+
+
+def test_scan_landmarks_round_trip(tmp_path):
+    from ghum_dr.register.landmarks import ScanLandmarks
+
+    pts = np.array([[0.1, 1.2, 0.0], [np.nan, np.nan, np.nan]])
+    sets = {"mediapipe_pose": {"names": ["a", "b"], "kinds": np.array(["joint", "surface"]), "points": pts,
+                               "n_views": np.array([3, 0]), "rms_px": np.array([1.5, np.nan])}}
+    ScanLandmarks(sets, 18, 4).save(tmp_path / "l.json")
+    back = ScanLandmarks.load(tmp_path / "l.json")
+    assert back.n_renders == 18 and back.n_detected == 4
+    np.testing.assert_array_equal(back.sets["mediapipe_pose"]["points"], pts)
+    assert list(back.sets["mediapipe_pose"]["kinds"]) == ["joint", "surface"]
