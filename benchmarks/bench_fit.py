@@ -2,8 +2,8 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python benchmarks/bench_fit.py --out benchmarks/results
-    /tmp/venv/bin/python benchmarks/bench_fit.py --out /tmp/r --quick      # fewer repeats / fits
+    .venv/bin/python benchmarks/bench_fit.py --out benchmarks/results
+    .venv/bin/python benchmarks/bench_fit.py --out /tmp/r --quick      # fewer repeats / fits
 
 Writes ``OUT/fit_speed.json`` and prints a summary. Sections:
 

@@ -2,8 +2,8 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python benchmarks/bench_model.py --out benchmarks/results --repeats 200
-    /tmp/venv/bin/python benchmarks/bench_model.py --out /tmp/r --models ghum --repeats 50 --no-peer
+    .venv/bin/python benchmarks/bench_model.py --out benchmarks/results --repeats 200
+    .venv/bin/python benchmarks/bench_model.py --out /tmp/r --models ghum --repeats 50 --no-peer
 
 Writes ``OUT/model_speed.json`` and prints a table. See ``benchmarks/README.md`` for what every
 number means. In short:

@@ -2,8 +2,8 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python benchmarks/bench_prior.py --out benchmarks/results
-    /tmp/venv/bin/python benchmarks/bench_prior.py --out /tmp/r --skip fits recovery photos   # speed only
+    .venv/bin/python benchmarks/bench_prior.py --out benchmarks/results
+    .venv/bin/python benchmarks/bench_prior.py --out /tmp/r --skip fits recovery photos   # speed only
 
 Writes ``OUT/prior.json``. Sections:
 

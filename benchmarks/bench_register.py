@@ -2,7 +2,7 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python benchmarks/bench_register.py --world /tmp/team/world_small \\
+    .venv/bin/python benchmarks/bench_register.py --world out/world \\
         --models ghuml --limit 1 --out benchmarks/results
 
 Per scan: wall seconds of ``register_scan`` (stage timings inside), landmark capture
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     from ghum_dr.register import Scan, load_scan
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--world", type=Path, default=Path("/tmp/team/world_small"))
+    p.add_argument("--world", type=Path, default=Path("out/world"))
     p.add_argument("--split", default="test")
     p.add_argument("--kinds", nargs="+", default=["body"])
     p.add_argument("--models", nargs="+", default=["ghuml"])

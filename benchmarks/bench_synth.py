@@ -2,8 +2,8 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python benchmarks/bench_synth.py --out benchmarks/results
-    /tmp/venv/bin/python benchmarks/bench_synth.py --out /tmp/r --samples 8 --no-ray
+    .venv/bin/python benchmarks/bench_synth.py --out benchmarks/results
+    .venv/bin/python benchmarks/bench_synth.py --out /tmp/r --samples 8 --no-ray
 
 Writes ``OUT/synth.json``. Every number includes all outputs of a sample: model
 evaluation, the Mitsuba scene update (BVH), RGB (``spp`` samples per pixel), the

@@ -2,8 +2,8 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python benchmarks/bench_train.py --out benchmarks/results
-    /tmp/venv/bin/python benchmarks/bench_train.py --out /tmp/r --models ghuml --repeats 20
+    .venv/bin/python benchmarks/bench_train.py --out benchmarks/results
+    .venv/bin/python benchmarks/bench_train.py --out /tmp/r --models ghuml --repeats 20
 
 Writes ``OUT/train.json``:
 

@@ -2,8 +2,8 @@
 
 Usage (from the repository root)::
 
-    /tmp/venv/bin/python benchmarks/bench_world.py --out benchmarks/results
-    /tmp/venv/bin/python benchmarks/bench_world.py --out /tmp/r --subjects 1   # quicker
+    .venv/bin/python benchmarks/bench_world.py --out benchmarks/results
+    .venv/bin/python benchmarks/bench_world.py --out /tmp/r --subjects 1   # quicker
 
 Writes ``OUT/world.json`` (and ``OUT/world_mediapipe.png``: the renders MediaPipe saw,
 with its landmarks). Sections:

@@ -1,6 +1,6 @@
 """Regenerate the user guide's pictures (docs/images/guide_*.png).
 
-    /tmp/venv/bin/python docs/images/guide_make_images.py
+    .venv/bin/python docs/images/guide_make_images.py
 
 - guide_conventions.png: the mean body in its rest pose with the world axes (X red = the
   body's left, Y green = up, Z blue = facing) and the keypoint sets projected by an OpenCV
