@@ -251,13 +251,27 @@ def steady_state(model, batch, repeats, warmup) -> dict:
     g = fb_numpy(pool[0])[1]
     expect = loss.wv_np.sum(1) + loss.wj_np.sum(1)
     res["grad_check_translation_max_rel_err"] = float(np.abs(g - expect).max() / np.abs(expect).max())
-    try:
-        runner = model._runner(batch)
-        res["frozen_recordings"] = {"primal": int(runner.primal.n_recordings),
-                                    "vjp": int(runner.vjp.n_recordings)}
-    except Exception as error:  # noqa: BLE001
-        res["frozen_recordings"] = f"unavailable ({type(error).__name__})"
+    res["frozen_recordings"] = frozen_recordings(model, batch)
     return res
+
+
+def used_runner(model, batch):
+    """The frozen functions a plain ``model(params)`` call replays (trained models: the
+    structure with their decoders and PSD inside the kernels)."""
+    if hasattr(model, "_kernel_parts"):
+        return model._runner(batch, model._kernel_parts()[0])
+    return model._runner(batch)
+
+
+def frozen_recordings(model, batch):
+    """How often the frozen primal and VJPs were recorded (1 each = no re-recording)."""
+    try:
+        runner = used_runner(model, batch)
+        vjps = getattr(runner, "_vjps", None)
+        vjp = sum(int(f.n_recordings) for f in vjps.values()) if vjps is not None else int(runner.vjp.n_recordings)
+        return {"primal": int(runner.primal.n_recordings), "vjp": vjp}
+    except Exception as error:  # noqa: BLE001
+        return f"unavailable ({type(error).__name__})"
 
 
 # --------------------------------------------------------------------------------------------
@@ -641,7 +655,7 @@ def breakdown(model, repeats) -> dict:
     except AttributeError as error:
         res["validate_convert"] = f"unavailable ({error})"
     try:
-        runner = model._runner(batch)
+        runner = used_runner(model, batch)
         probes["frozen_primal"] = _Probe(runner, "primal")
         probes["frozen_vjp"] = _Probe(runner, "vjp")
     except AttributeError as error:
@@ -745,11 +759,7 @@ def breakdown(model, repeats) -> dict:
     buf = io.StringIO()
     pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(14)
     res["cprofile_forward_tensor_200_calls"] = [ln for ln in buf.getvalue().splitlines() if ln.strip()][-16:]
-    try:
-        runner = model._runner(batch)
-        res["frozen_recordings"] = {"primal": int(runner.primal.n_recordings), "vjp": int(runner.vjp.n_recordings)}
-    except Exception as error:  # noqa: BLE001
-        res["frozen_recordings"] = f"unavailable ({type(error).__name__})"
+    res["frozen_recordings"] = frozen_recordings(model, batch)
     return res
 
 
@@ -788,7 +798,8 @@ def interleaved_speedup(model_a, model_b, batch, repeats, warmup) -> dict:
         out[key] = {"ratio_of_medians": float(np.median(a) / np.median(b)),
                     "median_of_paired_ratios": float(np.median(a / b)),
                     "ratio_of_mins": float(a.min() / b.min()),
-                    "a_median_ms": float(np.median(a) * 1e3), "b_median_ms": float(np.median(b) * 1e3)}
+                    "a_median_ms": float(np.median(a) * 1e3), "b_median_ms": float(np.median(b) * 1e3),
+                    "a_min_ms": float(a.min() * 1e3), "b_min_ms": float(b.min() * 1e3)}
     return out
 
 
@@ -897,9 +908,31 @@ def best_peer(peer, batch, stat="median_ms"):
     return f, fb
 
 
+def trained_comparison(ghum_dr, results, args) -> dict:
+    """Trained models (``ghum_dr.train``) against the artist ones and GHUML-trained against
+    GHUM-trained, interleaved like :func:`interleaved_speedup`, for every pair whose both
+    models were measured. Values: time(a) / time(b) and both sides' medians and minima."""
+    measured = {n for n, m in results["models"].items() if m.get("status") == "ok"}
+    pairs = [(f"{n}-trained", n) for n in ("ghum", "ghuml")] + [("ghum-trained", "ghuml-trained")]
+    out = {}
+    for a, b in pairs:
+        if not {a, b} <= measured:
+            continue
+        ma, mb = ghum_dr.load(a), ghum_dr.load(b)
+        for batch in args.batches:
+            print(f"# {a} vs {b} interleaved B={batch} ...", flush=True)
+            try:
+                out[f"{a}/{b}_B{batch}"] = interleaved_speedup(ma, mb, batch, max(20, args.repeats // (1 if batch <= 8 else 4)), 5)
+            except Exception as error:  # noqa: BLE001
+                out[f"{a}/{b}_B{batch}"] = error_entry(error)
+        del ma, mb
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=os.path.join(REPO, "benchmarks", "results"))
+    ap.add_argument("--json", default="model_speed.json", help="file name of the results in --out")
     ap.add_argument("--repeats", type=int, default=200, help="timed calls per steady-state number")
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--models", nargs="+", default=["ghum", "ghuml"])
@@ -963,6 +996,9 @@ def main(argv=None):
 
             try:
                 r["numpy_baseline"] = numpy_baseline(model, batch, args.repeats, args.warmup, dr_out)
+                if getattr(model, "shape_decoder", None) is not None or getattr(model, "pose_correctives", None) is not None:
+                    r["numpy_baseline"]["note"] = ("trained model: the numpy baseline and the float64 reference "
+                                                   "are its linear part only (no VAE decoders, no PSD)")
             except Exception as error:  # noqa: BLE001
                 r["numpy_baseline"] = error_entry(error)
         print(f"# {name}: breakdown at batch 1 ...", flush=True)
@@ -1006,6 +1042,8 @@ def main(argv=None):
         missing = [n for n, m in (("ghum", g), ("ghuml", gl)) if m.get("status") != "ok"]
         results["ghuml_speedup"] = {"status": "unavailable", "reason": f"model(s) not measured: {missing}"}
 
+    results["trained_vs_artist"] = trained_comparison(ghum_dr, results, args)
+
     if args.no_peer:
         results["peer"] = {"status": "unavailable", "reason": "--no-peer"}
     else:
@@ -1029,7 +1067,7 @@ def main(argv=None):
     results["loadavg_end"] = loadavg()
     results["code_end"] = code_version()
 
-    path = os.path.join(args.out, "model_speed.json")
+    path = os.path.join(args.out, args.json)
     with open(path, "w") as f:
         json.dump(results, f, indent=1)
     table = summarise(results)

@@ -12,8 +12,11 @@ Writes ``OUT/train.json``:
   steady state after one warm-up epoch; ``pose_step``: one pose re-estimation of those 64
   items (L-BFGS-B, ``--pose-iterations`` iterations).
 - ``vae_epoch``: one shape-VAE epoch over 800 rest shapes (batch 64).
-- ``full_config``: wall time of the full configurations, read from their
-  ``out/train_full_<model>/report.json`` when they have been run.
+- ``full_config_s`` and ``report``: wall time and results of a finished training run, read
+  from its ``report.json`` (``--report MODEL=PATH``; default ``out/train_full_<model>/``):
+  the Table-2 analogue per region for the artist, the trained model and every ablation
+  (``table2_mm``), the PSD factorisation, the VAE-vs-PCA errors (main latent size and the
+  ablation sizes when the run had them), the pose-step errors and the BCD epoch times.
 - ``eval_speed``: forward (and forward+backward w.r.t. theta/translation/betas) of the
   artist and trained models at batch 1 and 64, median over ``--repeats`` calls on inputs
   built beforehand (TensorXf, as bench_model's ``tensor`` path), timed to
@@ -52,7 +55,7 @@ def bench_bcd(name: str, pose_iterations: int) -> dict:
     from ghum_dr.train.config import DEFAULTS
     from ghum_dr.train.synthetic import planted_psd, synthetic_set
 
-    model = ghum_dr.load(name)
+    model = ghum_dr.load(f"{name}-artist")
     data = synthetic_set(model, subjects=8, poses=7, seed=0, planted=planted_psd(model, 0))
     cfg = dict(DEFAULTS["bcd"], pose_every=0, pose_iterations=pose_iterations)
     bcd = BlockCoordinateDescent(model, data, {s: np.zeros(model.n_shape) for s in data.rest}, cfg, 0)
@@ -73,7 +76,7 @@ def bench_vae(name: str) -> dict:
     from ghum_dr.train.vae import VAE
     from ghum_dr.train.vae_training import fit_vae
 
-    model = ghum_dr.load(name)
+    model = ghum_dr.load(f"{name}-artist")
     rng = np.random.default_rng(0)
     data = model.rest_vertices.ravel() + rng.normal(size=(800, model.n_shape)) @ model.arrays["shape_basis"]
     vae = VAE.from_pca(data, 16)
@@ -88,7 +91,7 @@ def bench_eval(name: str, trained_path: str | None, repeats: int) -> dict:
     import ghum_dr
     from ghum_dr.model_drjit import GhumModel
 
-    models = {"artist": ghum_dr.load(name)}
+    models = {"artist": ghum_dr.load(f"{name}-artist")}
     if trained_path and os.path.isfile(trained_path):
         with np.load(trained_path) as f:
             models["trained"] = GhumModel(name, {k: f[k] for k in f.files}, ghum_dr.load_skeleton())
@@ -108,20 +111,37 @@ def bench_eval(name: str, trained_path: str | None, repeats: int) -> dict:
     return out
 
 
+def report_summary(report: dict, path: str) -> dict:
+    """The numbers of a training ``report.json`` that docs/training.md quotes."""
+    latent = {kind: {k: v for k, v in report[kind].items() if k not in ("history", "config")}
+              for kind in ("shape", "expression")}
+    history = report.get("bcd_history", [])
+    return {"path": path, "data": report.get("data"), "items": report.get("items"),
+            "table2_mm": report.get("test", {}).get("mm"), "test_items": report.get("test", {}).get("items"),
+            "psd_factorisation": report.get("psd_factorisation"), "latent_spaces": latent,
+            "pose_step_error_mm": [h["pose_error_mm"] for h in history if "pose_error_mm" in h],
+            "bcd_epoch_s_median": float(np.median([h["epoch_seconds"] for h in history])) if history else None}
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--models", nargs="+", default=["ghuml", "ghum"])
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--pose-iterations", type=int, default=30)
+    parser.add_argument("--report", action="append", default=[], metavar="MODEL=PATH",
+                        help="report.json of a finished training run of MODEL (repeatable)")
     args = parser.parse_args(argv)
+    reports = dict(item.split("=", 1) for item in args.report)
     results = {"machine": {"cpus": os.cpu_count()}, "models": {}}
     for name in args.models:
         r = {"bcd": bench_bcd(name, args.pose_iterations), "vae": bench_vae(name)}
-        report = os.path.join(REPO, "out", f"train_full_{name}", "report.json")
+        report = reports.get(name, os.path.join(REPO, "out", f"train_full_{name}", "report.json"))
         if os.path.isfile(report):
             with open(report) as f:
-                r["full_config_s"] = json.load(f)["seconds"]
+                full = json.load(f)
+            r["full_config_s"] = full["seconds"]
+            r["report"] = report_summary(full, report)
         trained = os.path.join(REPO, "ghum_dr", "assets", f"trained_{name}.npz")
         r["eval_speed"] = bench_eval(name, trained, args.repeats)
         results["models"][name] = r

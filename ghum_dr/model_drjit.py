@@ -7,10 +7,11 @@
 
 Shapes: ``theta`` (B, 121) radians, ``translation`` (B, 3) metres, ``beta_b`` (B, Kb),
 ``beta_f`` (B, Kf); outputs ``vertices`` (B, V, 3) and ``joints`` (B, 63, 3) in metres.
-The shape and expression decoders are linear here (PCA of a MakeHuman population and of
-MakeHuman's face units); the trained VAEs plug in through :class:`ShapeDecoder`-like
-callables later. Pose-space correctives are an interface (``pose_correctives``) that is
-None until trained.
+The artist model's shape and expression decoders are linear (PCA of a MakeHuman population
+and of MakeHuman's face units) and it has no pose-space correctives; a trained model
+(``ghum_dr.train``) adds VAE decoders (:class:`LatentMLP` in front of the linear bases) and
+a :class:`PoseSpaceDeformation` as ``pose_correctives``, both evaluated inside the same
+frozen kernels.
 
 Speed: the whole forward is one frozen Dr.Jit function (replayed kernels, no re-tracing);
 gradients flow through a :class:`drjit.CustomOp` whose backward is a second frozen
@@ -37,6 +38,10 @@ DIRECT = dr.ReduceMode.Direct
 # Adjoints of gathers from tiny arrays read by every vertex (latents, joint transforms)
 # are reductions onto a few addresses: per-thread copies avoid atomic contention.
 LATENT = TRANSFORM = dr.ReduceMode.Expand
+# ... but not in the tiny kernels of the learned layers (a few hundred lanes): plain atomics
+# need no per-thread copies to clear and reduce, and compile fastest (measured, cold cache:
+# GHUM-trained forward+backward 17 s with Direct, 29 s with Local).
+SMALL = DIRECT
 # From this batch size on, the rest shape is two GEMMs instead of per-vertex gathers
 # (measured: gathers win at batch 1, where GEMM launches dominate; GEMMs win at 64).
 GEMM_MIN_BATCH = 8
@@ -145,6 +150,17 @@ class _Structure:
     n_face: int
     max_depth: int
     influences: int
+    # Learned layers evaluated inside the kernels (trained models; empty for the artist):
+    shape_layers: tuple = ()       # shape-decoder widths, e.g. (16, 128, 128, 16)
+    expression_layers: tuple = ()  # expression-decoder widths
+    psd_hidden: int = 0            # PSD hidden units H (0: no PSD inside the kernels)
+    psd_rank: int = 0              # rank r of a factorised PSD output layer (0: not factorised)
+    psd_groups: tuple = ()         # PSD group (index into PSD_GROUPS) of every joint
+
+    @property
+    def psd_latents(self) -> int:
+        """Rows of the PSD output layer the kernels read: r, or H when not factorised."""
+        return self.psd_rank or self.psd_hidden
 
 
 def forward_arrays(s: _Structure, batch: int, model: dict, theta, translation, beta_b, beta_f,
@@ -159,36 +175,127 @@ def forward_arrays(s: _Structure, batch: int, model: dict, theta, translation, b
     dominate. Joint centres are linear in the latents, c = C X-bar + (C S) beta_b + (C E)
     beta_f, so they come from cached joint bases -- unless the regressor's inputs are being
     trained (``regress_from_vertices``), when they are regressed from the rest vertices.
+
+    Trained models (``s.shape_layers`` / ``expression_layers`` / ``psd_hidden``) add a few
+    tiny kernels in front: the VAE decoders' hidden layers turn beta into the latents of
+    the linear bases, and the PSD's hidden units become one more set of latents of the
+    rest shape, with its output layer as their basis (:func:`_psd_latents`).
     """
+    beta_b, beta_f = _decode_latents(s, batch, model, beta_b, beta_f)
+    psd = _psd_latents(s, batch, model, theta) if s.psd_hidden else None
     latents = (beta_b, beta_f)
-    rest = _rest_by_gemm(s, batch, model, latents) if batch >= GEMM_MIN_BATCH else None
+    rest = _rest_by_gemm(s, batch, model, latents, psd) if batch >= GEMM_MIN_BATCH else None
     if regress_from_vertices:
         centres = _regress_joints(s, batch, model, latents)
     else:
         centres = _linear_joints(s, batch, model, latents)
     dr.eval(centres)  # read ~30 times per joint by the kinematics kernel
     transforms, joints = _forward_kinematics(s, batch, model, theta, translation, centres)
-    return _skin(s, batch, model, latents, transforms, correctives, rest), joints
+    return _skin(s, batch, model, latents, transforms, correctives, rest, psd), joints
 
 
-def _rest_by_gemm(s: _Structure, batch: int, model: dict, latents):
-    """Large batches: the rest shape (B*3V) and face offsets (B*3Vf) as two GEMMs."""
+def _dense(x: Float, weight: Float, batch: int, n_in: int, n_out: int, bias: Float | None = None) -> Float:
+    """x W (+ b) on flat arrays: x (B*n_in), W (n_in*n_out) row-major, b (n_out); one lane per
+    output, the n_in products unrolled."""
+    i = dr.arange(UInt32, batch * n_out)
+    b, o = i // n_out, i % n_out
+    value = Float(0.0) if bias is None else dr.gather(Float, bias, o, mode=DIRECT)
+    for k in range(n_in):
+        value = dr.fma(dr.gather(Float, x, b * n_in + k, mode=SMALL),
+                       dr.gather(Float, weight, k * n_out + o, mode=DIRECT), value)
+    return value
+
+
+def _dense_prelu(x: Float, weight: Float, bias: Float, slope: Float, batch: int, n_in: int,
+                 n_out: int) -> Float:
+    """One decoder layer PReLU(x W + b) (see :func:`_dense`; slopes (n_out))."""
+    value = _dense(x, weight, batch, n_in, n_out, bias)
+    o = dr.arange(UInt32, batch * n_out) % n_out
+    return dr.maximum(value, 0) + dr.gather(Float, slope, o, mode=DIRECT) * dr.minimum(value, 0)
+
+
+def _decode_latents(s: _Structure, batch: int, model: dict, beta_b, beta_f):
+    """The VAE decoders' hidden layers (:class:`LatentMLP`): beta -> g(beta) - g(0), the
+    latents of the linear bases. Both decoders advance together, so their equal-width
+    layers share a kernel. Linear spaces pass through."""
+    x = {"shape_decoder": beta_b, "expression_decoder": beta_f}
+    widths = {"shape_decoder": s.shape_layers, "expression_decoder": s.expression_layers}
+    for l in range(max(len(w) for w in widths.values()) - 1):
+        for prefix, w in widths.items():
+            if l < len(w) - 1:
+                x[prefix] = _dense_prelu(x[prefix], model[f"{prefix}_w{l}"], model[f"{prefix}_b{l}"],
+                                         model[f"{prefix}_a{l}"], batch, w[l], w[l + 1])
+                if l == len(w) - 2:  # zero latents stay the mean body (GhumModel._fold_decoder_offsets)
+                    x[prefix] = x[prefix] - dr.gather(Float, model[f"{prefix}_offset"],
+                                                      dr.arange(UInt32, batch * w[-1]) % w[-1])
+        dr.eval(*x.values())
+    return x["shape_decoder"], x["expression_decoder"]
+
+
+def _rotation_features(theta: Float, dof_index: UInt32, batch: int, n_joints: int, n_dofs: int) -> Float:
+    """PSD pose feature (B*9J): local rotation Rx Ry Rz of every joint minus I, row-major 3x3
+    (one lane per entry: each lane computes its joint's rotation and keeps one entry)."""
+    i = dr.arange(UInt32, batch * n_joints * 9)
+    row, e = i // 9, i % 9
+    b, j = row // n_joints, row % n_joints
+    rotation = dr.identity(Matrix3f)
+    for axis in range(3):
+        dof = dr.gather(UInt32, dof_index, j * 3 + axis)
+        angle = dr.gather(Float, theta, b * n_dofs + dof, dof < n_dofs, mode=DIRECT)
+        rotation = rotation @ _axis_rotation(axis, angle)
+    value = Float(0.0)
+    for k in range(9):
+        value = dr.select(e == k, rotation[k // 3][k % 3] - (1.0 if k % 4 == 0 else 0.0), value)
+    return value
+
+
+def _psd_latents(s: _Structure, batch: int, model: dict, theta: Float) -> Float:
+    """(B*r) latents of the PSD output layer: the (B*H) hidden units of
+    :class:`PoseSpaceDeformation` (rest response subtracted; one lane per (row, unit) sums
+    its 4 groups' masked products, the 9J features unrolled), times its projection (H, r)
+    when the output layer is factorised."""
+    n_in, n = 9 * s.n_joints, s.psd_hidden
+    features = _rotation_features(theta, model["dof_index"], batch, s.n_joints, s.n_dofs)
+    dr.eval(features)  # read by every hidden unit
+    i = dr.arange(UInt32, batch * n)
+    b, k = i // n, i % n
+    bias = dr.gather(Float, model["psd_hidden_bias"], k, mode=DIRECT)
+    groups = [bias] * len(PSD_GROUPS)
+    for f in range(n_in):
+        g = s.psd_groups[f // 9]
+        groups[g] = dr.fma(dr.gather(Float, features, b * n_in + f, mode=SMALL),
+                           dr.gather(Float, model["psd_hidden_weight"], f * n + k, mode=DIRECT), groups[g])
+    hidden = sum(dr.maximum(h, 0) for h in groups) - len(groups) * dr.maximum(bias, 0)
+    dr.eval(hidden)
+    if s.psd_rank:
+        hidden = _dense(hidden, model["psd_projection"], batch, n, s.psd_rank)
+        dr.eval(hidden)  # read by every vertex
+    return hidden
+
+
+def _rest_by_gemm(s: _Structure, batch: int, model: dict, latents, psd=None):
+    """Large batches: the rest shape (B*3V) and face offsets (B*3Vf) as two GEMMs (three
+    with the PSD's latents (B*r) times its output layer (r, 3V))."""
     beta_b, beta_f = latents
     shape = dr.matmul(TensorXf(beta_b, (batch, s.n_shape)),
                       TensorXf(model["shape_basis"], (s.n_shape, 3 * s.n_vertices)))
     face = dr.matmul(TensorXf(beta_f, (batch, s.n_expression)),
                      TensorXf(model["expression_basis"], (s.n_expression, 3 * s.n_face)))
     rest = shape + TensorXf(model["mean"], (1, 3 * s.n_vertices))
+    if psd is not None:
+        rest = rest + dr.matmul(TensorXf(psd, (batch, s.psd_latents)),
+                                TensorXf(model["psd_output"], (s.psd_latents, 3 * s.n_vertices)))
     dr.eval(rest, face)
     return rest.array, face.array
 
 
-def _rest_points(s: _Structure, model: dict, latents, b: UInt32, v: UInt32) -> Array3f:
-    """Rest positions X-bar + S beta_b + E beta_f of vertices ``v`` in batch rows ``b``.
+def _rest_points(s: _Structure, model: dict, latents, b: UInt32, v: UInt32, psd=None) -> Array3f:
+    """Rest positions X-bar + S beta_b + E beta_f (+ PSD) of vertices ``v`` in batch rows ``b``.
 
     Bases are row-major: shape_basis[k * 3V + 3v + c], expression_basis[k * 3Vf + 3f + c]
     over the face region (``expression_slot[v]`` = f, or Vf outside it), so neighbouring
-    SIMD lanes (vertices) read neighbouring memory.
+    SIMD lanes (vertices) read neighbouring memory. ``psd`` (B*r PSD latents, or None)
+    with its output layer psd_output[k * 3V + 3v + c], read like the shape basis.
     """
     beta_b, beta_f = latents
     slot = dr.gather(UInt32, model["expression_slot"], v)
@@ -204,6 +311,9 @@ def _rest_points(s: _Structure, model: dict, latents, b: UInt32, v: UInt32) -> A
             value = dr.fma(dr.gather(Float, beta_f, b * s.n_expression + k, in_face, mode=LATENT),
                            dr.gather(Float, model["expression_basis"], k * 3 * s.n_face + 3 * slot + c,
                                      in_face, mode=DIRECT), value)
+        for k in range(s.psd_latents if psd is not None else 0):
+            value = dr.fma(dr.gather(Float, psd, b * s.psd_latents + k, mode=LATENT),
+                           dr.gather(Float, model["psd_output"], k * 3 * s.n_vertices + i, mode=DIRECT), value)
         coords.append(value)
     return Array3f(*coords)
 
@@ -291,7 +401,7 @@ def _affine(rotation: Matrix3f, offset: Array3f) -> Matrix4f:
 
 
 def _skin(s: _Structure, batch: int, model: dict, latents, transforms: Matrix4f, correctives,
-          rest=None) -> Float:
+          rest=None, psd=None) -> Float:
     """x_i = sum_k w_ik G_jk [x~_i; 1] for every (batch row, vertex): flat (B*V*3)."""
     i = dr.arange(UInt32, batch * s.n_vertices)
     b, v = i // s.n_vertices, i % s.n_vertices
@@ -303,7 +413,7 @@ def _skin(s: _Structure, batch: int, model: dict, latents, transforms: Matrix4f,
         for e in range(12):
             blended[e] = dr.fma(weight, g[e // 4][e % 4], blended[e])
     if rest is None:
-        x = _rest_points(s, model, latents, b, v)
+        x = _rest_points(s, model, latents, b, v, psd)
     else:
         shape, face = rest
         slot = dr.gather(UInt32, model["expression_slot"], v)
@@ -450,11 +560,17 @@ class PoseSpaceDeformation:
     (``hidden_weight`` (9J, H), ``hidden_bias`` (1, H)), the H-vectors are summed and a
     linear layer ``output_weight`` (H, 3V) (L1-sparse in training) gives the offsets. The
     rest pose's response is subtracted, so D(0) = 0 exactly.
+
+    A shipped model may store the output layer factorised, ``projection`` (H, r) times
+    ``output_weight`` (r, 3V) (``ghum_dr.train.psd.factorise``): the model then reads r
+    PSD latents per vertex instead of H.
     """
 
     def __init__(self, skeleton: Skeleton, hidden_weight: TensorXf, hidden_bias: TensorXf,
-                 output_weight: TensorXf):
+                 output_weight: TensorXf, projection: TensorXf | None = None):
         self.hidden_weight, self.hidden_bias, self.output_weight = hidden_weight, hidden_bias, output_weight
+        self.projection = projection
+        self.skeleton = skeleton
         n = skeleton.n_joints
         dof_index = np.full((n, 3), skeleton.n_dofs, np.uint32)
         dof_index[skeleton.dof_joint, skeleton.dof_axis] = np.arange(skeleton.n_dofs)
@@ -466,23 +582,13 @@ class PoseSpaceDeformation:
 
     @property
     def parameters(self) -> list:
-        return [self.hidden_weight, self.hidden_bias, self.output_weight]
+        extra = [] if self.projection is None else [self.projection]
+        return [self.hidden_weight, self.hidden_bias, self.output_weight, *extra]
 
     def features(self, theta: TensorXf) -> TensorXf:
-        """(B, 9J) local rotation minus identity, row-major 3x3 per joint (one kernel: each
-        lane computes its joint's rotation and keeps one entry)."""
+        """(B, 9J) local rotation minus identity, row-major 3x3 per joint."""
         batch = theta.shape[0]
-        i = dr.arange(UInt32, batch * self._n_joints * 9)
-        row, e = i // 9, i % 9
-        b, j = row // self._n_joints, row % self._n_joints
-        rotation = dr.identity(Matrix3f)
-        for axis in range(3):
-            dof = dr.gather(UInt32, self._dof_index, j * 3 + axis)
-            angle = dr.gather(Float, theta.array, b * self._n_dofs + dof, dof < self._n_dofs, mode=DIRECT)
-            rotation = rotation @ _axis_rotation(axis, angle)
-        value = Float(0.0)
-        for k in range(9):
-            value = dr.select(e == k, rotation[k // 3][k % 3] - (1.0 if k % 4 == 0 else 0.0), value)
+        value = _rotation_features(theta.array, self._dof_index, batch, self._n_joints, self._n_dofs)
         return TensorXf(value, (batch, 9 * self._n_joints))
 
     def hidden(self, features: TensorXf) -> TensorXf:
@@ -494,20 +600,30 @@ class PoseSpaceDeformation:
         return total - 4 * dr.maximum(self.hidden_bias, 0)
 
     def __call__(self, theta: TensorXf) -> TensorXf:
-        return dr.matmul(self.hidden(self.features(theta)), self.output_weight)
+        return dr.matmul(self.latents(theta), self.output_weight)
+
+    def latents(self, theta: TensorXf) -> TensorXf:
+        """(B, r) inputs of the output layer: the hidden units (times the projection)."""
+        h = self.hidden(self.features(theta))
+        return h if self.projection is None else dr.matmul(h, self.projection)
 
     def arrays(self) -> dict:
-        return {"psd_hidden_weight": self.hidden_weight.numpy(),
-                "psd_hidden_bias": self.hidden_bias.numpy().ravel(),
-                "psd_output_weight": self.output_weight.numpy()}
+        out = {"psd_hidden_weight": self.hidden_weight.numpy(),
+               "psd_hidden_bias": self.hidden_bias.numpy().ravel(),
+               "psd_output_weight": self.output_weight.numpy()}
+        if self.projection is not None:
+            out["psd_projection"] = self.projection.numpy()
+        return out
 
     @classmethod
     def from_arrays(cls, arrays: dict, skeleton: Skeleton):
         if "psd_hidden_weight" not in arrays:
             return None
         f32 = lambda k: np.asarray(arrays[k], np.float32)
+        projection = TensorXf(f32("psd_projection")) if "psd_projection" in arrays else None
         return cls(skeleton, TensorXf(f32("psd_hidden_weight")),
-                   TensorXf(f32("psd_hidden_bias").reshape(1, -1)), TensorXf(f32("psd_output_weight")))
+                   TensorXf(f32("psd_hidden_bias").reshape(1, -1)), TensorXf(f32("psd_output_weight")),
+                   projection)
 
 
 class ParamsError(ValueError):
@@ -522,7 +638,10 @@ class GhumModel:
     ``part_names``, ``face_mask`` / ``hand_l_mask`` / ``hand_r_mask`` (V,) bool, ``mirror``
     (V,), ``landmarks`` name -> (triangle, barycentric), ``joint_frames`` (J, 3, 3).
     ``trainable``: the model's differentiable Dr.Jit arrays (see :data:`TRAINABLE`).
-    ``pose_correctives``: None, or a callable TensorXf (B, n_dofs) -> TensorXf (B, 3V).
+    ``pose_correctives``: None, or a callable TensorXf (B, n_dofs) -> TensorXf (B, 3V); a
+    :class:`PoseSpaceDeformation` runs inside the frozen kernels (unless its weights are
+    grad-enabled), any other callable in front of them. ``shape_decoder`` /
+    ``expression_decoder``: None (linear) or a :class:`LatentMLP`, likewise.
     """
 
     def __init__(self, name: str, arrays: dict, skeleton: Skeleton):
@@ -571,6 +690,7 @@ class GhumModel:
         self.pose_correctives = PoseSpaceDeformation.from_arrays(arrays, skeleton)
         self._runners = {}
         self._joint_cache = (None, {})
+        self._kernel_cache = (None, None)
 
     def _fold_decoder_offsets(self, arrays: dict) -> dict:
         """Make zero latents the mean body for VAE models too: the decoder's g(0) (nonzero
@@ -668,23 +788,25 @@ class GhumModel:
         """Posed vertices (B, V, 3) and joints (B, J, 3), differentiable w.r.t. the params
         (and :attr:`trainable`) when they are grad-enabled Dr.Jit tensors."""
         batch, inputs = self._as_inputs(params)
-        for slot, decoder, width in ((2, self.shape_decoder, self.n_shape),
-                                     (3, self.expression_decoder, self.n_expression)):
-            if decoder is not None:  # VAE: the basis is the decoder's last layer
+        structure, learned = self._kernel_parts()
+        for slot, decoder, width, inside in ((2, self.shape_decoder, self.n_shape, structure.shape_layers),
+                                             (3, self.expression_decoder, self.n_expression, structure.expression_layers)):
+            if decoder is not None and not inside:  # VAE being trained: decoded in front
                 h = decoder(TensorXf(inputs[slot], (batch, width)))
                 if slot in self._latent_offsets:
                     h = h - self._latent_offsets[slot]
                 inputs[slot] = _opaque(h.array)
-        if self.pose_correctives is not None:  # outside the frozen kernels: any Dr.Jit callable
+        if self.pose_correctives is not None and not structure.psd_hidden:  # any Dr.Jit callable
             inputs.append(self._correctives(inputs[0], batch))
-        runner = self._runner(batch)
+        runner = self._runner(batch, structure, len(inputs) > len(_FIELDS))
+        static = {**self.static, **self._joint_bases(), **learned}
         if frozen:
             flags = (tuple(k for k, v in self.trainable.items() if dr.grad_enabled(v)),
                      tuple(dr.grad_enabled(x) for x in inputs))
             vertices, joints = dr.custom(_ForwardOp, *(self.trainable[k] for k in TRAINABLE),
-                                         {**self.static, **self._joint_bases()}, inputs, runner, flags)
+                                         static, inputs, runner, flags)
         else:
-            model = {**self.trainable, **self.static, **self._joint_bases()}
+            model = {**self.trainable, **static}
             regress = any(dr.grad_enabled(self.trainable[k]) for k in REGRESSOR_INPUTS)
             vertices, joints = runner.primal_unfrozen(model, *inputs, regress_from_vertices=regress)
         return Output(TensorXf(vertices, (batch, self.n_vertices, 3)),
@@ -716,10 +838,61 @@ class GhumModel:
             raise ValueError(f"pose_correctives returned shape {tuple(out.shape)}; expected {expected}.")
         return _opaque(out.array)
 
-    def _runner(self, batch: int) -> _Runner:
-        key = (batch, self.pose_correctives is not None)  # structure of the frozen inputs
+    def _kernel_parts(self) -> tuple[_Structure, dict]:
+        """The structure and arrays that evaluate the learned parts inside the frozen kernels:
+        each VAE decoder (:class:`LatentMLP`) and the PSD (:class:`PoseSpaceDeformation`)
+        whose weights are not grad-enabled. Parts being trained, and a ``pose_correctives``
+        that is any other callable, run in front of the kernels instead (:meth:`__call__`).
+        Cached on the Dr.Jit variables of the parts' tensors (an in-place edit is a new one)."""
+        parts = {"shape_decoder": self.shape_decoder, "expression_decoder": self.expression_decoder,
+                 "psd": self.pose_correctives}
+        sources = {}  # part -> the flat arrays of its weights, for the parts that go inside
+        for key, part in parts.items():
+            if isinstance(part, LatentMLP) if key != "psd" else type(part) is PoseSpaceDeformation:
+                flat = [p.array for p in part.parameters]
+                if not dr.grad_enabled(flat):
+                    sources[key] = flat
+        variables = [(k, [x.index for x in xs]) for k, xs in sources.items()]
+        if self._kernel_cache[0] == variables:
+            return self._kernel_cache[1]
+        inside = {k: parts[k] for k in sources if k != "psd"}
+        psd = parts["psd"] if "psd" in sources else None
+        arrays, widths = {}, {}
+        for key, decoder in inside.items():
+            widths[key] = (int(decoder.weights[0].shape[0]), *(int(w.shape[1]) for w in decoder.weights))
+            latent = self.n_shape if key == "shape_decoder" else self.n_expression
+            if widths[key][0] != latent or widths[key][-1] != latent:
+                raise ValueError(f"{key} maps {widths[key][0]} -> {widths[key][-1]} latents; expected {latent} -> {latent}.")
+            arrays.update({k: _float(v.ravel()) for k, v in decoder.arrays(key).items()})
+            slot = 2 if key == "shape_decoder" else 3
+            offset = self._latent_offsets[slot].numpy() if slot in self._latent_offsets else np.zeros(widths[key][-1])
+            arrays[f"{key}_offset"] = _float(offset)
+        groups = ()
+        if psd is not None:
+            if tuple(psd.hidden_weight.shape)[0] != 9 * self.skeleton.n_joints:
+                raise ValueError(f"pose_correctives has {psd.hidden_weight.shape[0]} pose features; "
+                                 f"expected 9 x {self.skeleton.n_joints} joints.")
+            groups = tuple(PSD_GROUPS.index(j.group) for j in self.skeleton.joints)
+            arrays["psd_hidden_weight"] = _float(psd.hidden_weight.numpy())
+            arrays["psd_hidden_bias"] = _float(psd.hidden_bias.numpy())
+            arrays["psd_output"] = _float(psd.output_weight.numpy())
+            if psd.projection is not None:
+                arrays["psd_projection"] = _float(psd.projection.numpy())
+        structure = dataclasses.replace(
+            self.structure, shape_layers=widths.get("shape_decoder", ()),
+            expression_layers=widths.get("expression_decoder", ()),
+            psd_hidden=0 if psd is None else int(psd.hidden_weight.shape[1]), psd_groups=groups,
+            psd_rank=0 if psd is None or psd.projection is None else int(psd.projection.shape[1]))
+        dr.make_opaque(*arrays.values())  # evaluated inputs: a rebuilt dict replays the same recording
+        self._kernel_cache = (variables, (structure, arrays), sources)  # sources: keeps the indices taken
+        return structure, arrays
+
+    def _runner(self, batch: int, structure: _Structure | None = None, external_correctives: bool = False) -> _Runner:
+        """The frozen functions for ``batch`` (default structure: the linear kernels only)."""
+        structure = self.structure if structure is None else structure
+        key = (batch, structure, external_correctives)  # structure of the frozen inputs
         if key not in self._runners:
-            self._runners[key] = _Runner(self.structure, batch)
+            self._runners[key] = _Runner(structure, batch)
         return self._runners[key]
 
     def rest_joints(self) -> np.ndarray:
@@ -869,7 +1042,10 @@ def load(name: str = "ghum") -> GhumModel:
         raise ValueError(f"Unknown model {name!r}; choose one of {tuple(MODEL_FILES)}.")
     path = asset_path(key)
     if not path.is_file():
-        hint = ("train it with `ghum-dr train ghum_dr/train/configs/full.json --install`" if "trained" in key
+        base = key.split("-")[0]
+        hint = (f"reinstall ghum_dr or train it with `ghum-dr train ghum_dr/train/configs/full_{base}.json "
+                f"--install` (the artist model {base + '-artist'!r} is rebuilt by `python -m ghum_dr.template.build`)"
+                if MODEL_FILES[key].startswith("trained")
                 else "rebuild it with `python -m ghum_dr.template.build` (or reinstall ghum_dr)")
         raise FileNotFoundError(f"Model asset {path} is missing; {hint}.")
     try:

@@ -5,12 +5,19 @@ import json
 import numpy as np
 import pytest
 
+import ghum_dr
 from ghum_dr.model_drjit import TensorXf
 from ghum_dr.train.bcd import BlockCoordinateDescent
 from ghum_dr.train.config import DEFAULTS, ConfigError, TrainConfig
 from ghum_dr.train.data import DataError, RegistrationSet
 from ghum_dr.train.pose_estimator import estimate_poses
 from ghum_dr.train.synthetic import planted_psd, synthetic_set
+
+
+@pytest.fixture(scope="module")
+def ghuml():
+    """The artist GHUML by name (whatever ``ghum_dr.load("ghuml")`` is): training starts from it."""
+    return ghum_dr.load("ghuml-artist")
 
 
 @pytest.fixture(scope="module")
@@ -140,3 +147,94 @@ def test_shipped_configs_are_valid():
     import ghum_dr.train
     for path in (Path(ghum_dr.train.__file__).parent / "configs").glob("*.json"):
         TrainConfig.load(path)
+
+
+def _registration_folders(model, data, root, hand_item: int):
+    """``data`` written the way registration (R) writes it: ``<regs>/<id>/registration.npz``
+    (vertices, theta, translation, rest_vertices, model) next to a scan world that lists the
+    items (manifest plus placeholder item files: from_registrations reads item metadata only).
+    Item ``hand_item`` becomes a left-hand close-up; non-neutral items carry a perturbed
+    rest shape (the neutral item's must win)."""
+    from ghum_dr.world.dataset import FORMAT
+    world, regs = root / "world", root / "registrations"
+    items = []
+    for i, item_id in enumerate(data.ids):
+        kind = "hand_l" if i == hand_item else "body"
+        pose_kind = "gesture" if i == hand_item else str(data.pose_kinds[i])
+        items.append({"id": item_id, "subject": int(data.subjects[i]), "kind": kind, "pose_kind": pose_kind,
+                      "split": "train" if data.subjects[i] == 0 else "test"})
+        for sub, ext in (("meta", "json"), ("scans", "ply"), ("truth", "npz")):
+            (world / sub).mkdir(parents=True, exist_ok=True)
+            (world / sub / f"{item_id}.{ext}").write_text("")
+        rest = data.rest[int(data.subjects[i])] + (0 if pose_kind == "neutral" else 1e-3)
+        (regs / item_id).mkdir(parents=True)
+        np.savez(regs / item_id / "registration.npz", vertices=data.vertices[i], theta=data.theta[i],
+                 translation=data.translation[i], rest_vertices=rest, model=np.array("ghuml"))
+    (world / "world.json").write_text(json.dumps({"format": FORMAT, "config": {}, "subjects": [], "items": items}))
+    return world, regs
+
+
+def test_registrations_are_read_with_their_metadata_and_filters(ghuml, dataset, tmp_path):
+    world, regs = _registration_folders(ghuml, dataset, tmp_path, hand_item=2)
+    data = RegistrationSet.from_registrations(regs, world, ghuml)
+    assert data.ids == dataset.ids and len(data) == len(dataset)
+    assert np.abs(data.vertices - dataset.vertices).max() < 1e-12
+    assert np.abs(data.theta - dataset.theta).max() < 1e-12 and np.abs(data.translation - dataset.translation).max() < 1e-12
+    for s in (0, 1):
+        assert np.abs(data.rest[s] - dataset.rest[s]).max() < 1e-12  # the neutral item's rest shape
+    assert data.kinds[2] == "hand_l" and data.masks[2].sum() == ghuml.hand_l_mask.sum()
+    assert data.masks[2][ghuml.hand_l_mask].all() and data.masks[0].all()
+    train = RegistrationSet.from_registrations(regs, world, ghuml, splits=("train",))
+    assert set(train.subjects) == {0} and set(train.splits) == {"train"}
+    (regs / dataset.ids[1] / "registration.npz").unlink()  # items without a registration are skipped
+    assert len(RegistrationSet.from_registrations(regs, world, ghuml)) == len(dataset) - 1
+
+
+@pytest.mark.parametrize("problem, message", [
+    ("model", "registers model 'ghum'"), ("topology", "wrong topology"), ("nan", "NaN"), ("none", "no registrations")])
+def test_bad_registration_folders_give_clear_errors(ghuml, dataset, tmp_path, problem, message):
+    world, regs = _registration_folders(ghuml, dataset, tmp_path, hand_item=2)
+    path = regs / dataset.ids[0] / "registration.npz"
+    with np.load(path) as f:
+        arrays = dict(f)
+    if problem == "model":
+        arrays["model"] = np.array("ghum")
+    elif problem == "topology":
+        arrays["vertices"] = arrays["vertices"][:100]
+    elif problem == "nan":
+        arrays["vertices"][3, 1] = np.nan
+    if problem == "none":
+        for item_id in dataset.ids:
+            (regs / item_id / "registration.npz").unlink()
+    else:
+        np.savez(path, **arrays)
+    with pytest.raises(DataError, match=message):
+        RegistrationSet.from_registrations(regs, world, ghuml)
+
+
+@pytest.mark.slow
+def test_training_pipeline_end_to_end(tmp_path):
+    """``train`` on a tiny synthetic config: every stage runs, the assets are written under
+    the family name with the PSD factorised to the configured rank, they load as a model,
+    and the report holds the Table-2 columns of the artist, trained and unfactorised models."""
+    from ghum_dr.model_drjit import GhumModel, PoseSpaceDeformation
+    from ghum_dr.train.loop import train
+    config = TrainConfig({
+        "model": "ghuml", "out": str(tmp_path / "run"), "seed": 1,
+        "shape": {"population": 20, "test_population": 5, "latent": 16, "epochs": 1},
+        "expression": {"samples": 40, "test_samples": 10, "latent": 20, "epochs": 1},
+        "data": {"source": "synthetic", "synthetic_subjects": 2, "synthetic_poses": 2},
+        "bcd": {"epochs": 2, "pose_every": 1, "pose_iterations": 3, "eval_iterations": 3},
+        "export": {"psd_rank": 4}})
+    report = train(config, progress=False)
+    assert report["model"] == "ghuml" and report["psd_factorisation"]["rank"] == 4
+    assert {"artist", "trained", "dense_psd", "no_psd"} <= set(report["test"]["mm"])
+    assert len(report["bcd_history"]) == 2
+    for key, path in report["assets"].items():
+        assert path.endswith(f"trained_ghuml{'_pca' if key == 'pca' else ''}.npz")
+        with np.load(path) as f:
+            arrays = {k: f[k] for k in f.files}
+        assert arrays["psd_projection"].shape == (32, 4)
+        model = GhumModel("ghuml", arrays, ghum_dr.load_skeleton())
+        assert type(model.pose_correctives) is PoseSpaceDeformation
+        assert np.isfinite(model(model.sample(1, seed=0)).vertices.numpy()).all()

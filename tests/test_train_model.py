@@ -8,9 +8,15 @@ import drjit as dr
 import ghum_dr
 from ghum_dr.model_drjit import GhumModel, TensorXf
 from ghum_dr.train.assemble import model_arrays
-from ghum_dr.train.psd import initial_psd
+from ghum_dr.train.psd import factorise, initial_psd
 from ghum_dr.train.regressor import JointCorrection
 from ghum_dr.train.vae import VAE
+
+
+@pytest.fixture(scope="module")
+def ghuml():
+    """The artist GHUML by name (whatever ``ghum_dr.load("ghuml")`` is): training starts from it."""
+    return ghum_dr.load("ghuml-artist")
 
 
 def test_initial_components_reproduce_the_artist_model(ghuml):
@@ -87,3 +93,162 @@ def test_zero_latents_give_rest_vertices_for_a_trained_vae(ghuml):
     p = model.zero_params(1)
     p.beta_b[:] = beta
     assert np.abs(model(p).vertices.numpy()[0] - expected).max() < 1e-5
+
+
+@pytest.fixture(scope="module")
+def learned(ghuml):
+    """GHUML with non-trivial learned parts in every slot: VAE decoders away from identity
+    and a PSD with a random output layer (centimetre offsets, so its gradients show)."""
+    rng = np.random.default_rng(5)
+    shape = VAE.from_pca(ghuml.arrays["vertices"].ravel() + rng.normal(size=(40, 3 * ghuml.n_vertices)) * 1e-2, ghuml.n_shape)
+    face = ghuml.arrays["expression_basis"].shape[1]
+    expression = VAE.from_pca(rng.normal(size=(40, face)) * 2e-2, ghuml.n_expression, centred=False)
+    for vae in (shape, expression):
+        d = vae.decoder
+        d.weights = [w + TensorXf((rng.normal(size=w.shape) * 0.05).astype(np.float32)) for w in d.weights]
+        d.biases = [b + TensorXf((rng.normal(size=b.shape) * 0.05).astype(np.float32)) for b in d.biases]
+        d.slopes = [TensorXf(np.full(a.shape, 0.7, np.float32)) for a in d.slopes]
+    psd = initial_psd(ghuml.skeleton, ghuml.n_vertices, seed=2, scale=3.0)
+    psd.output_weight = TensorXf((rng.normal(size=psd.output_weight.shape) * 1e-2).astype(np.float32))
+    return GhumModel("ghuml", model_arrays(ghuml.arrays, shape=shape, expression=expression, psd=psd), ghuml.skeleton)
+
+
+def _in_front(model):
+    """The same parts as opaque callables: evaluated in front of the kernels (the path
+    training and custom correctives take)."""
+    shape, expression, psd = model.shape_decoder, model.expression_decoder, model.pose_correctives
+    model.shape_decoder, model.expression_decoder = (lambda x: shape(x)), (lambda x: expression(x))
+    model.pose_correctives = lambda theta: psd(theta)
+    return shape, expression, psd
+
+
+@pytest.mark.parametrize("factorised", [False, True])
+def test_learned_parts_inside_the_kernels_match_the_layers(learned, factorised):
+    """Decoders and PSD inside the frozen kernels (batch 1: per-vertex gathers; 9: GEMMs)
+    give what the LatentMLP / PoseSpaceDeformation layers give in front of them."""
+    psd = learned.pose_correctives
+    if factorised:
+        learned.pose_correctives = factorise(psd, learned.sample(64, seed=3, pose_scale=0.4).theta, 5)[0]
+    try:
+        assert learned._kernel_parts()[0].psd_hidden == 32
+        assert learned._kernel_parts()[0].psd_rank == (5 if factorised else 0)
+        for batch in (1, 9):
+            p = learned.sample(batch, seed=batch, pose_scale=0.4)
+            inside = learned(p)
+            offsets = learned.pose_correctives(TensorXf(p.theta.astype(np.float32))).numpy()
+            assert np.abs(offsets).max() > 3e-4  # the PSD does something
+            parts = _in_front(learned)
+            try:
+                front = learned(p)
+            finally:
+                learned.shape_decoder, learned.expression_decoder, learned.pose_correctives = parts
+            assert np.abs(inside.vertices.numpy() - front.vertices.numpy()).max() < 2e-6
+            assert np.abs(inside.joints.numpy() - front.joints.numpy()).max() < 2e-6
+    finally:
+        learned.pose_correctives = psd
+
+
+@pytest.mark.parametrize("field", ["theta", "beta_b", "beta_f"])
+def test_learned_model_gradients_match_finite_differences(learned, field):
+    """AD through the in-kernel decoders and PSD (one frozen VJP) against central FD."""
+    rng = np.random.default_rng(7)
+    p = learned.sample(2, seed=5, pose_scale=0.3)
+    w = rng.normal(size=(2, learned.n_vertices, 3))
+    q = p.to_drjit(requires_grad=True)
+    dr.backward(dr.sum(learned(q).vertices.array * TensorXf(w.astype(np.float32)).array))
+    grad = dr.grad(getattr(q, field)).numpy()
+    picks = [(0, int(k)) for k in np.argsort(-np.abs(grad[0]))[:3]] + [(1, int(rng.integers(grad.shape[1])))]
+    if field == "theta":  # a PSD group each: body, hand, face
+        s = learned.skeleton
+        picks += [(1, s.dof_index("spine_lumbar", "x")), (0, s.dof_index("index_2_l", "x")), (1, s.dof_index("jaw", "x"))]
+
+    def loss(params):
+        return float((learned(params).vertices.numpy().astype(np.float64) * w).sum())
+    eps = 1e-3
+    for idx in picks:
+        plus, minus = p.numpy(), p.numpy()
+        getattr(plus, field)[idx] += eps
+        getattr(minus, field)[idx] -= eps
+        fd = (loss(plus) - loss(minus)) / (2 * eps)
+        assert grad[idx] == pytest.approx(fd, rel=3e-2, abs=1e-2 * np.abs(grad).max()), (field, idx)
+
+
+def test_trainable_learned_parts_run_in_front_with_gradients(learned):
+    """Grad-enabled PSD weights take the in-front path: same output, and the gradient of
+    an output-layer entry matches finite differences."""
+    p = learned.sample(1, seed=6, pose_scale=0.4)
+    w = np.random.default_rng(2).normal(size=(1, learned.n_vertices, 3)).astype(np.float32)
+    psd = learned.pose_correctives
+    reference = learned(p).vertices.numpy()
+    weight = dr.detach(psd.output_weight)
+    base = weight.numpy().copy()
+    try:
+        psd.output_weight = TensorXf(base)
+        dr.enable_grad(psd.output_weight)
+        assert learned._kernel_parts()[0].psd_hidden == 0  # trained parts leave the kernels
+        out = learned(p.to_drjit())
+        assert np.abs(out.vertices.numpy() - reference).max() < 2e-6
+        dr.backward(dr.sum(out.vertices.array * TensorXf(w).array))
+        grad = dr.grad(psd.output_weight).numpy()
+        k = np.unravel_index(np.argmax(np.abs(grad)), grad.shape)
+        values = []
+        for sign in (1, -1):
+            changed = base.copy()
+            changed[k] += sign * 1e-2
+            psd.output_weight = TensorXf(changed)
+            values.append(float((learned(p).vertices.numpy() * w).sum()))
+        assert grad[k] == pytest.approx((values[0] - values[1]) / 2e-2, rel=3e-2)
+    finally:
+        psd.output_weight = weight
+
+
+def test_factorise_is_exact_at_the_output_layer_rank(ghuml):
+    """A rank-3 output layer factorised to rank 3 reproduces the offsets; rank H is a no-op;
+    a lower rank reports its error."""
+    rng = np.random.default_rng(0)
+    psd = initial_psd(ghuml.skeleton, ghuml.n_vertices, seed=1, scale=3.0)
+    low = rng.normal(size=(32, 3)) @ rng.normal(size=(3, 3 * ghuml.n_vertices)) * 1e-4
+    psd.output_weight = TensorXf(low.astype(np.float32))
+    theta = ghuml.sample(80, seed=2, pose_scale=0.4).theta
+    exact, error = factorise(psd, theta, 3)
+    assert exact.projection.shape == (32, 3) and exact.output_weight.shape == (3, 3 * ghuml.n_vertices)
+    test = TensorXf(ghuml.sample(5, seed=9, pose_scale=0.4).theta.astype(np.float32))
+    assert error < 1e-5
+    assert np.abs(exact(test).numpy() - psd(test).numpy()).max() < 1e-6 * np.abs(psd(test).numpy()).max() + 1e-9
+    assert factorise(psd, theta, 32) == (psd, 0.0)
+    psd.output_weight = TensorXf(rng.normal(size=(32, 3 * ghuml.n_vertices)).astype(np.float32) * 1e-4)
+    assert 0.05 < factorise(psd, theta, 3)[1] < 1.0
+    again = type(psd).from_arrays(exact.arrays(), ghuml.skeleton)  # the asset round trip keeps the factors
+    assert np.abs(again(test).numpy() - exact(test).numpy()).max() < 1e-9
+
+
+def test_learned_model_replays_one_recording(learned):
+    """The in-kernel arrays are cached: repeated calls (numpy inputs, grad-enabled tensors)
+    replay one recording of the frozen primal and VJP instead of recording every call."""
+    for seed in range(4):
+        learned(learned.sample(3, seed=seed))
+        q = learned.sample(3, seed=seed).to_drjit(requires_grad=True)
+        dr.backward(dr.sum(learned(q).vertices.array))
+    runner = learned._runner(3, learned._kernel_parts()[0])
+    assert runner.primal.n_recordings == 1
+    assert [f.n_recordings for f in runner._vjps.values()] == [1]
+
+
+@pytest.mark.parametrize("name", ["ghuml-trained", "ghum-trained"])
+def test_shipped_trained_models_rest_and_translation(name):
+    """The shipped trained models: zero parameters give ``rest_vertices`` / ``rest_joints``
+    (PSD(0) = 0, decoder offsets folded into the mean), a root translation moves every
+    vertex rigidly, and the PSD output layer is the factorised one the export writes."""
+    if not ghum_dr.model_drjit.asset_path(name).is_file():
+        pytest.skip(f"{name} is not installed")
+    model = ghum_dr.load(name)
+    assert model.shape_decoder is not None and model.pose_correctives is not None
+    assert model._kernel_parts()[0].psd_rank == model.pose_correctives.projection.shape[1] == 8
+    out = model(model.zero_params(1))
+    assert np.abs(out.vertices.numpy()[0] - model.rest_vertices).max() < 2e-6
+    assert np.abs(out.joints.numpy()[0] - model.rest_joints()).max() < 2e-6
+    p = model.sample(1, seed=3)
+    moved = p.numpy()
+    moved.translation[0] = [0.3, -0.1, 0.2]
+    shift = model(moved).vertices.numpy() - model(p).vertices.numpy()
+    assert np.abs(shift - [0.3, -0.1, 0.2]).max() < 2e-6

@@ -16,13 +16,13 @@ import numpy as np
 from tqdm import tqdm
 
 import drjit as dr
-from ghum_dr.model_drjit import Float, GhumModel, Params, TensorXf, _aligned_float
+from ghum_dr.model_drjit import Float, GhumModel, Params, PoseSpaceDeformation, TensorXf, _aligned_float
 from ghum_dr.train import losses
 from ghum_dr.train.assemble import model_arrays
 from ghum_dr.train.data import RegistrationSet
 from ghum_dr.train.optim import Adam
 from ghum_dr.train.pose_estimator import estimate_poses
-from ghum_dr.train.psd import initial_psd
+from ghum_dr.train.psd import factorise, initial_psd
 from ghum_dr.train.regressor import JointCorrection, bone_alignment
 from ghum_dr.train.skinning import SkinningWeights, SkinSmoothness
 
@@ -125,14 +125,21 @@ class BlockCoordinateDescent:
         model.pose_correctives = self.psd
         return model
 
-    def exported_arrays(self) -> dict:
-        """Asset arrays of the current model (numpy), regressor pruned of zero entries."""
+    def exported_arrays(self, psd_rank: int = 0) -> tuple[dict, float]:
+        """Asset arrays of the current model (numpy), regressor pruned of zero entries, and
+        the PSD output layer factorised to rank ``psd_rank`` (0: kept whole) on the
+        training poses. Returns (arrays, relative RMS error of the factorised PSD offsets
+        on those poses)."""
         rows, cols, values = self.correction.merged()
         values = values.numpy()
         keep = np.abs(values) > 1e-7
         keep[:len(self.correction.base_rows)] = True
-        return model_arrays(self.model.arrays, skin_weights=self.skin.weights().numpy(),
-                            regressor=(rows[keep], cols[keep], values[keep]), psd=self.psd)
+        psd, error = self.psd, 0.0
+        if psd_rank > 0:
+            psd, error = factorise(_detached(self.psd), self.latents.theta, psd_rank)
+        arrays = model_arrays(self.model.arrays, skin_weights=self.skin.weights().numpy(),
+                              regressor=(rows[keep], cols[keep], values[keep]), psd=psd)
+        return arrays, error
 
     # -- one model update ------------------------------------------------------------------
     def loss(self, idx: np.ndarray) -> tuple[Float, dict]:
@@ -207,7 +214,7 @@ class BlockCoordinateDescent:
             dr.disable_grad(p)
         model.trainable["skin_weights"] = dr.detach(self.skin.weights())
         model.trainable["regressor_values"] = dr.detach(self.correction.merged()[2])
-        model.pose_correctives = _Detached(self.psd)
+        model.pose_correctives = _detached(self.psd)  # a PoseSpaceDeformation: runs in the kernels
         errors = np.zeros(len(self.data))
         for kind in np.unique(self.data.kinds):
             free = ("theta", "translation", "beta_f") if (kind == "head" and free_expression) else ("theta", "translation")
@@ -281,16 +288,8 @@ class BlockCoordinateDescent:
             self.history = json.loads(str(s["history"]))
 
 
-class _Detached:
-    """PSD evaluated without gradients to its weights (pose steps differentiate theta only)."""
-
-    def __init__(self, psd):
-        self.psd = psd
-
-    def __call__(self, theta):
-        from ghum_dr.model_drjit import PoseSpaceDeformation
-        frozen = PoseSpaceDeformation.__new__(PoseSpaceDeformation)
-        frozen.__dict__.update(self.psd.__dict__)
-        frozen.hidden_weight, frozen.hidden_bias, frozen.output_weight = (
-            dr.detach(self.psd.hidden_weight), dr.detach(self.psd.hidden_bias), dr.detach(self.psd.output_weight))
-        return frozen(theta)
+def _detached(psd: PoseSpaceDeformation) -> PoseSpaceDeformation:
+    """The PSD with weights detached from training (pose steps differentiate theta only)."""
+    detach = lambda t: None if t is None else dr.detach(t)  # noqa: E731
+    return PoseSpaceDeformation(psd.skeleton, detach(psd.hidden_weight), detach(psd.hidden_bias),
+                                detach(psd.output_weight), detach(psd.projection))

@@ -1,7 +1,7 @@
 """Training configuration: JSON with fixed sections and keys (unknown keys are errors).
 
     {"model": "ghuml", "out": "out/train_small", "seed": 0,
-     "shape": {...}, "expression": {...}, "bcd": {...}, "data": {...}}
+     "shape": {...}, "expression": {...}, "bcd": {...}, "data": {...}, "export": {...}}
 
 Every key and its default is listed in :data:`DEFAULTS` (one source of truth); see
 ``ghum_dr/train/configs/small.json`` (minutes) and ``full.json`` (the shipped models).
@@ -39,6 +39,11 @@ DEFAULTS = {
         "w_skin_smooth": 0.1, "w_skin_prior": 100.0, "w_mesh_smooth": 0.0,
         "w_regressor_l1": 1e-3, "w_regressor_magnitude": 20.0, "w_regressor_alignment": 10.0,
         "checkpoint_every": 1,
+    },
+    "export": {                       # the shipped assets (not part of a checkpoint's identity)
+        # rank of the PSD output layer in the assets (train.psd.factorise; 0: all H units):
+        # the model reads this many PSD latents per vertex, which sets its forward speed
+        "psd_rank": 8,
     },
 }
 

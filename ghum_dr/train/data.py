@@ -163,6 +163,12 @@ class RegistrationSet:
             with np.load(path, allow_pickle=False) as r:
                 if str(r["model"]) != _base_name(model):
                     raise DataError(f"{path} registers model {str(r['model'])!r}, not {_base_name(model)!r}.")
+                expected = {"vertices": (model.n_vertices, 3), "rest_vertices": (model.n_vertices, 3),
+                            "theta": (model.skeleton.n_dofs,), "translation": (3,)}
+                for key, shape in expected.items():
+                    if np.shape(r[key]) != shape:
+                        raise DataError(f"{path}: {key} has shape {np.shape(r[key])}; model {model.name!r} "
+                                        f"needs {shape} (wrong topology?).")
                 verts.append(np.asarray(r["vertices"]))
                 theta.append(np.asarray(r["theta"]))
                 trans.append(np.asarray(r["translation"]))

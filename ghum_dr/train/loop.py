@@ -33,7 +33,8 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     save_json(out / "config.json", dict(config))
     start = time.perf_counter()
-    artist = ghum_dr.load(config["model"])
+    artist = ghum_dr.load(f"{config['model']}-artist")  # training starts from the artist model,
+    artist.name = config["model"]  # whatever the default is; files and reports use the family name
     shape_vae, shape_pca, shape_report = _latent_stage(out / "shape.npz", artist, config, "shape", progress)
     expr_vae, expr_pca, expr_report = _latent_stage(out / "expression.npz", artist, config, "expression", progress)
     learned = GhumModel(artist.name, model_arrays(artist.arrays, shape=shape_vae, expression=expr_vae), artist.skeleton)
@@ -46,17 +47,20 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         bcd.load(checkpoint, expected={"bcd": config["bcd"], "data": config["data"], "seed": config["seed"]})
     bcd.tag = {"bcd": config["bcd"], "data": config["data"], "seed": config["seed"]}
     bcd.run(config["bcd"]["epochs"], checkpoint, progress)
-    arrays = bcd.exported_arrays()
+    arrays, psd_error = bcd.exported_arrays(config["export"]["psd_rank"])
     assets = {"vae": out / f"trained_{artist.name}.npz", "pca": out / f"trained_{artist.name}_pca.npz"}
     _save_npz(assets["vae"], arrays)
     _save_npz(assets["pca"], model_arrays(arrays, shape=shape_pca, expression=expr_pca))
     report = {"model": artist.name, "config": dict(config), "data": data.source,
               "items": {"train": len(train_set), "total": len(data)},
               "shape": shape_report, "expression": expr_report, "bcd_history": bcd.history,
-              "assets": {k: str(v) for k, v in assets.items()}}
+              "assets": {k: str(v) for k, v in assets.items()},
+              "psd_factorisation": {"rank": config["export"]["psd_rank"],
+                                    "relative_offset_error_on_training_poses": psd_error}}
     test = data.subset(split="test") if (data.splits == "test").any() else None
     if test is not None:
-        variants, variant_shapes = ablation_variants(artist, arrays, shape_vae, shape_pca, expr_vae, expr_pca)
+        dense = bcd.exported_arrays(0)[0] if config["export"]["psd_rank"] > 0 else None
+        variants, variant_shapes = ablation_variants(artist, arrays, shape_vae, shape_pca, expr_vae, expr_pca, dense)
         report["test"] = evaluate(artist, variants, variant_shapes, test, config["bcd"]["eval_iterations"], out)
     report["seconds"] = time.perf_counter() - start
     plot_curves(report, out)
@@ -64,11 +68,12 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
     return report
 
 
-def ablation_variants(artist, arrays, shape_vae, shape_pca, expr_vae, expr_pca):
+def ablation_variants(artist, arrays, shape_vae, shape_pca, expr_vae, expr_pca, dense_psd=None):
     """The trained model and its ablations (name -> arrays, name -> shape space):
     trained (VAE), trained_pca (linear spaces), no_psd (trained without correctives),
     artist_skinning (trained with the artist's weights: initial vs optimised skinning),
-    latents_only (the learned shape/expression spaces on the artist's rig) and rig_only."""
+    latents_only (the learned shape/expression spaces on the artist's rig), rig_only, and
+    dense_psd (``dense_psd`` arrays: the trained model before its PSD was factorised)."""
     no_psd = {k: v for k, v in arrays.items() if not k.startswith("psd_")}
     variants = {
         "trained": arrays,
@@ -81,6 +86,8 @@ def ablation_variants(artist, arrays, shape_vae, shape_pca, expr_vae, expr_pca):
         "rig_only": {**{k: v for k, v in arrays.items() if not k.startswith(("shape_decoder_", "expression_decoder_"))},
                      **{k: artist.arrays[k] for k in ("vertices", "shape_basis", "shape_std", "expression_basis")}},
     }
+    if dense_psd is not None:
+        variants["dense_psd"] = dense_psd
     artist_space = (artist.arrays["vertices"].ravel().astype(np.float64), artist.arrays["shape_basis"].astype(np.float64))
     shapes_of = {name: shape_pca if name == "trained_pca" else shape_vae for name in variants}
     shapes_of["rig_only"] = artist_space
