@@ -14,15 +14,21 @@ Writes ``OUT/prior.json``. Sections:
   dataset build in ``--retarget-report`` (``report.json`` of ``ghum-dr prior retarget``).
 - ``fits``: the monocular synthetic recovery case of ``tests/test_fit.py`` /
   ``bench_fit.py`` (keypoints + silhouette, default FitConfig) and its keypoint-only
-  variant, fitted with no pose prior, the Gaussian prior and the flow prior (latent
-  space): mean body-joint error (no alignment), IoU, time.
+  variant, fitted with no pose prior, the Gaussian prior and the flow prior (default
+  ``pose_latent="staged"``): mean body-joint error (no alignment), IoU, time.
 - ``recovery``: keypoint-only monocular recovery with two kinds of ground truth,
   independent Gaussian angles (the family of ``tests/test_fit.py``) and held-out mocap
-  frames (:func:`recovery_truth`), fitted with no prior, the Gaussian prior, the flow
-  prior in latent space and the flow prior on ambient angles (``pose_latent=False``).
+  frames (:func:`recovery_truth`), ``--recovery-cases`` (8) per kind, fitted with the
+  priors of ``--recovery-priors`` (:data:`RECOVERY_PRIORS`; default no prior, the Gaussian
+  prior and the flow prior): per-case errors, and means / medians over the cases in
+  ``summary``. ``--recovery-split validation`` fits the validation cases (other seeds and
+  frames, used to choose settings) into section ``recovery_validation`` instead. Every fit
+  is checkpointed to ``OUT/prior_recovery_rows.json`` (resume; delete it to refit).
 - ``training``: copied from ``--training-report`` (held-out log-likelihood of the flows and
   the diagonal-Gaussian / GMM baselines, training time).
-- ``photos``: the real photos of ``bench_real_photos.py`` fitted with the flow prior;
+- ``photos``: the real photos of ``bench_real_photos.py`` fitted with the flow prior
+  (default ``pose_latent="staged"``; each finished photo is checkpointed to
+  ``OUT/prior_photos_rows.json``, which a rerun resumes from: delete it to refit);
   overlays under ``OUT/prior_real_photos/<photo>/``, compared with the Gaussian-prior fits
   that ``bench_real_photos.py`` saved in ``OUT/real_photos/`` (same FitConfig otherwise):
   per photo IoU, keypoint error and the body flow's log-density of the fitted pose.
@@ -153,28 +159,46 @@ def bench_fits() -> dict:
     return res
 
 
-#: Pose priors compared in the recovery section (FitConfig overrides).
+#: Pose priors compared in the recovery section (FitConfig overrides). "flow" is the
+#: default flow fit (``pose_latent="staged"``); "flow_latent" optimises in the latent space
+#: in every stage (``pose_latent=True``, the first version).
 RECOVERY_PRIORS = {"none": dict(w_pose_prior=0.0), "gaussian": dict(pose_prior="gaussian"),
                    "flow": dict(pose_prior="flow"),
+                   "flow_latent": dict(pose_prior="flow", pose_latent=True),
                    "flow_angles": dict(pose_prior="flow", pose_latent=False)}
+#: Truth families of the recovery section.
+RECOVERY_KINDS = ("gaussian", "mocap")
+#: Case sets: "test" (reported) and "validation" (for choosing settings; other seeds and
+#: other frames of the held-out clips).
+RECOVERY_SPLITS = ("test", "validation")
 
 
-def recovery_truth(model, kind: str, k: int):
-    """Truth Params of recovery case ``k`` (0, 1, ...) of ``kind``:
+def recovery_truth(model, kind: str, k: int, split: str = "test"):
+    """Truth Params of recovery case ``k`` (0, 1, ...) of ``kind`` in ``split``:
 
-    - 'gaussian': ``model.sample(seed=3 + k, pose_scale=0.12)`` (independent Gaussian angles
-      around the A-pose, the truth family of ``tests/test_fit.py``; k = 0 is its case);
+    - 'gaussian': ``model.sample(seed=s, pose_scale=0.12)`` (independent Gaussian angles
+      around the A-pose, the truth family of ``tests/test_fit.py``), s = 3 + k for
+      'test' (k = 0 is the test_fit case), 1003 + k for 'validation';
     - 'mocap': the same shape / expression, body angles from held-out mocap frame
-      ``k * len(test) // 4`` (``load_mocap_poses('test')``; walk, run, hop, dance, basketball
-      clips), hands from ``sample_hand_poses(seed=k)``, face zero.
+      ``k * N // 8`` ('test'; from k = 8 on, shifted by N // 24 per round of 8) or
+      ``(2 k + 1) * N // 16`` ('validation', between the test frames) of
+      ``load_mocap_poses('test')`` (N = 759 frames of the walk, run, hop, dance, basketball
+      clips the flow never saw), hands from ``sample_hand_poses(seed=k)`` (seed 1000 + k
+      for 'validation'), face zero.
     Both get the monocular case's root rotation (yaw 20 deg) and translation."""
     from ghum_dr.prior import load_mocap_poses, sample_hand_poses
 
-    p = model.sample(seed=3 + k, pose_scale=0.12, shape_scale=1.0, expression_scale=0.5)
+    if split not in RECOVERY_SPLITS:
+        raise ValueError(f"split must be one of {RECOVERY_SPLITS}, got {split!r}.")
+    test = split == "test"
+    p = model.sample(seed=(3 if test else 1003) + k, pose_scale=0.12, shape_scale=1.0,
+                     expression_scale=0.5)
     if kind == "mocap":
-        test = load_mocap_poses("test")
-        theta = test[k * len(test) // 4].copy()
-        hands, _ = sample_hand_poses(1, seed=k, skeleton=model.skeleton)
+        frames = load_mocap_poses("test")
+        n = len(frames)
+        frame = (k % 8) * n // 8 + (k // 8) * n // 24 if test else ((2 * k + 1) * n // 16) % n
+        theta = frames[frame].copy()
+        hands, _ = sample_hand_poses(1, seed=k if test else 1000 + k, skeleton=model.skeleton)
         hand_dofs = np.concatenate([model.skeleton.group_dofs("hand_l"), model.skeleton.group_dofs("hand_r")])
         theta[hand_dofs] = hands[0, hand_dofs]
         p.theta[0] = model.skeleton.clamp(theta)
@@ -185,13 +209,34 @@ def recovery_truth(model, kind: str, k: int):
     return p
 
 
-def bench_recovery(cases: int = 4, size: int = 128) -> dict:
+def _summary(rows, priors) -> dict:
+    """Mean / median errors per prior over the cases every prior fitted."""
+    ok = [r for r in rows if all(name in r for name in priors)]
+    out = {"cases": [r["case"] for r in ok]}
+    for name in priors:
+        out[name] = {}
+        for key in ("joint_error_mm", "joint_error_translation_aligned_mm"):
+            v = [r[name][key] for r in ok]
+            out[name][key] = {"mean": float(np.mean(v)) if v else None,
+                              "median": float(np.median(v)) if v else None}
+    return out
+
+
+def bench_recovery(out: Path, cases: int = 8, split: str = "test", priors=("none", "gaussian", "flow"),
+                   size: int = 128) -> dict:
     """Monocular keypoint-only recovery (MediaPipe-pose 2D keypoints of one 128 px view,
     the camera of ``bench_fit.synthetic_case``), default FitConfig, for both truth kinds
-    of :func:`recovery_truth` and every prior of :data:`RECOVERY_PRIORS`."""
+    of :func:`recovery_truth` and the priors named (keys of :data:`RECOVERY_PRIORS`).
+
+    Cases the fit refuses before optimising (an init the camera does not see: the same
+    for every prior) are recorded as skipped and replaced by the next case index, so that
+    ``cases`` cases per kind are fitted. Every finished fit is checkpointed to
+    ``OUT/prior_recovery_rows.json`` (atomic); a rerun reuses it (resume)."""
     import ghum_dr
     from bench_fit import metrics
     from ghum_dr.fit import FitConfig, FitTargets, fit
+    from ghum_dr.fit.inputs import InputError
+    from ghum_dr.io import atomic_path, commit
     from ghum_dr.keypoints import keypoints_numpy
     from ghum_dr.scenes import look_at
 
@@ -199,29 +244,56 @@ def bench_recovery(cases: int = 4, size: int = 128) -> dict:
     a = np.radians(15)
     eye = np.array([0.0, 0.1, 0.0]) + 3.4 * np.array([np.sin(a), 0.05, np.cos(a)])
     cam = look_at(eye, [0.0, 0.05, 0.05], width=size, height=size, fov_y_deg=30)
-    res = {}
-    for kind in ("gaussian", "mocap"):
-        res[kind] = []
-        for k in range(cases):
-            p = recovery_truth(model, kind, k)
-            out = model(p)
-            pts = cam.project(keypoints_numpy(model, out, "mediapipe_pose")[0])
+    checkpoint = out / "prior_recovery_rows.json"
+    done = json.loads(checkpoint.read_text()) if checkpoint.is_file() else {}
+
+    def save(key, value):
+        done[key] = value
+        final, tmp = atomic_path(checkpoint)
+        tmp.write_text(json.dumps(done, indent=1, default=float))
+        commit(tmp, final)
+
+    res = {"split": split, "priors": {n: {k: v for k, v in RECOVERY_PRIORS[n].items()} for n in priors}}
+    for kind in RECOVERY_KINDS:
+        res[kind], res[kind + "_skipped"] = [], []
+        k = 0
+        while len(res[kind]) < cases:
+            p = recovery_truth(model, kind, k, split)
+            out_true = model(p)
+            pts = cam.project(keypoints_numpy(model, out_true, "mediapipe_pose")[0])
             targets = [FitTargets(camera=cam, keypoints={"mediapipe_pose": (pts, np.ones(len(pts)))},
                                   name="cam0")]
             row = {"case": k, "truth_body_log_prob": _body_log_prob(p.theta[0])}
-            for name, kw in RECOVERY_PRIORS.items():
-                r = fit(model, targets, FitConfig(progress=False, **kw))
-                m = metrics(model, r, p, out)
-                m["body_log_prob"] = _body_log_prob(r.params.theta[0])
-                row[name] = m
-                print(f"  {kind:8s} case {k} prior {name:11s}: joint error {m['joint_error_mm']:6.1f} mm "
-                      f"(aligned {m['joint_error_translation_aligned_mm']:5.1f}), log p "
-                      f"{m['body_log_prob']:6.1f} (truth {row['truth_body_log_prob']:6.1f}), "
-                      f"init {m['chosen_init']}, {m['seconds']:.0f} s", flush=True)
-            res[kind].append(row)
-    res["mean"] = {kind: {name: {key: float(np.mean([row[name][key] for row in res[kind]]))
-                                 for key in ("joint_error_mm", "joint_error_translation_aligned_mm")}
-                          for name in RECOVERY_PRIORS} for kind in ("gaussian", "mocap")}
+            for name in priors:
+                key = f"{split}/{kind}/{k}/{name}"
+                if key not in done:
+                    try:
+                        r = fit(model, targets, FitConfig(progress=False, **RECOVERY_PRIORS[name]))
+                    except InputError as error:
+                        save(key, {"skipped": str(error)})
+                    else:
+                        m = metrics(model, r, p, out_true)
+                        m["body_log_prob"] = _body_log_prob(r.params.theta[0])
+                        save(key, m)
+                    m = done[key]
+                    if "skipped" not in m:
+                        print(f"  {split} {kind:8s} case {k} prior {name:11s}: joint error "
+                              f"{m['joint_error_mm']:6.1f} mm (aligned "
+                              f"{m['joint_error_translation_aligned_mm']:5.1f}), log p "
+                              f"{m['body_log_prob']:6.1f} (truth {row['truth_body_log_prob']:6.1f}), "
+                              f"init {m['chosen_init']}, {m['seconds']:.0f} s", flush=True)
+                if "skipped" in done[key]:
+                    row = {"case": k, "skipped": done[key]["skipped"]}
+                    break
+                row[name] = done[key]
+            (res[kind + "_skipped"] if "skipped" in row else res[kind]).append(row)
+            k += 1
+    res["summary"] = {kind: _summary(res[kind], priors) for kind in RECOVERY_KINDS}
+    for kind in RECOVERY_KINDS:
+        print(f"  {split} {kind}: " + ", ".join(
+            f"{n} {res['summary'][kind][n]['joint_error_mm']['mean']:.1f} / "
+            f"{res['summary'][kind][n]['joint_error_translation_aligned_mm']['mean']:.1f} mm"
+            for n in priors))
     return res
 
 
@@ -238,9 +310,14 @@ def bench_photos(out: Path) -> dict:
     folder = shared_data_dir() / "images"
     if not folder.is_dir():
         return {"skipped": f"{folder} is absent"}
+    from ghum_dr.io import atomic_path, commit
+
     model = ghum_dr.load("ghum")
-    rows = {}
+    checkpoint = out / "prior_photos_rows.json"  # one row per finished photo (resume)
+    rows = json.loads(checkpoint.read_text()) if checkpoint.is_file() else {}
     for path in sorted(folder.glob("*.jpg")):
+        if path.name in rows:
+            continue
         image = load_image(path)
         h, w = image.shape[:2]
         camera = default_camera(w, h)
@@ -275,6 +352,9 @@ def bench_photos(out: Path) -> dict:
                                                         "coco17")[0])
                 row[name]["pck@0.1"] = pck(fitted, gt, visible, bbox)
         rows[path.name] = row
+        final, tmp = atomic_path(checkpoint)
+        tmp.write_text(json.dumps(rows, indent=1, default=float))
+        commit(tmp, final)
         print(f"  {path.name}: " + ", ".join(
             f"{k} IoU {v['iou']:.3f} body kp {v['keypoint_error_px'].get('mediapipe_pose', float('nan')):.1f} px "
             f"log p {v['body_log_prob']:.1f}" for k, v in row.items()))
@@ -291,6 +371,10 @@ def main(argv=None) -> int:
     ap.add_argument("--training-report", default=None, help="prior_report.json of `ghum-dr prior train`")
     ap.add_argument("--skip", nargs="*", default=[],
                     choices=("flow", "retarget", "fits", "recovery", "photos"))
+    ap.add_argument("--recovery-cases", type=int, default=8, help="cases per truth kind")
+    ap.add_argument("--recovery-split", default="test", choices=RECOVERY_SPLITS)
+    ap.add_argument("--recovery-priors", nargs="+", default=["none", "gaussian", "flow"],
+                    choices=tuple(RECOVERY_PRIORS))
     args = ap.parse_args(argv)
     sys.path.insert(0, os.path.join(REPO, "benchmarks"))
 
@@ -306,11 +390,13 @@ def main(argv=None) -> int:
     previous = args.out / "prior.json"
     if previous.is_file():  # keep sections this run skips
         old = json.loads(previous.read_text())
-        report.update({k: old[k] for k in ("flow", "retarget", "training", "fits", "recovery", "photos")
-                       if k in old})
+        report.update({k: old[k] for k in ("flow", "retarget", "training", "fits", "recovery",
+                                           "recovery_validation", "photos") if k in old})
     sections = {"flow": lambda: bench_flow(args.repeats),
                 "retarget": lambda: bench_retarget(args.clip, args.retarget_report),
-                "fits": bench_fits, "recovery": bench_recovery,
+                "fits": bench_fits,
+                "recovery": lambda: bench_recovery(args.out, args.recovery_cases, args.recovery_split,
+                                                   args.recovery_priors),
                 "photos": lambda: bench_photos(args.out)}
     if args.training_report and Path(args.training_report).is_file():
         rep = json.loads(Path(args.training_report).read_text())
@@ -319,7 +405,9 @@ def main(argv=None) -> int:
     for name, fn in sections.items():
         if name not in args.skip:
             print(name)
-            report[name] = fn()
+            validation = name == "recovery" and args.recovery_split == "validation"
+            key = "recovery_validation" if validation else name
+            report[key] = fn()
             report["seconds"] = time.perf_counter() - t0
             report["loadavg_end"] = list(os.getloadavg())
             final, tmp = atomic_path(previous)  # after every section: a long run keeps its parts

@@ -148,6 +148,20 @@ def test_camera_that_does_not_see_the_body_is_rejected(ghum, mono_case):
         fit(ghum, [targets[0], second], quick_config())
 
 
+def test_start_poses_the_camera_does_not_see_are_skipped(ghum, mono_case):
+    from ghum_dr.fit.fitting import _starts_in_view
+
+    p, targets, _ = mono_case
+    behind = p.numpy()
+    behind.translation[0] = 2.0 * targets[0].camera.center
+    with pytest.warns(UserWarning, match="behind"):
+        kept, unseen = _starts_in_view(ghum, targets, {"seen": p.numpy(), "behind": behind})
+    assert list(kept) == ["seen"] and list(unseen) == ["behind"]
+    assert "does not see the body" in unseen["behind"]
+    with pytest.raises(InputError, match="init 'behind'"):
+        _starts_in_view(ghum, targets, {"behind": behind})
+
+
 def test_cli_bad_inputs_write_nothing(tmp_path, capsys):
     import argparse
 

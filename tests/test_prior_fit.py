@@ -90,3 +90,89 @@ def test_flow_prior_config_and_keypoint_fit(ghum, mono_case):
     assert not ghum.limit_violations(result.params)
     assert result.keypoint_error_px[0][KP_SET]["mean"] < 5.0
     assert result.report()["config"]["pose_prior"] == "flow"
+
+
+def test_staged_latent_fitting_layouts(ghum, kinematic, mono_case):
+    """pose_latent="staged" (the flow default): angle space + Gaussian prior before the
+    full stage, the flow's latent space from the full stage on."""
+    from ghum_dr.fit import fitting as F
+    from ghum_dr.losses import GaussianPosePrior
+
+    p, targets, _ = mono_case
+    kpm = F._KeypointModel(ghum)
+    views, _ = F._prepare_views(ghum, [FitTargets(camera=t.camera, keypoints=t.keypoints)
+                                       for t in targets], quick_config(), kpm)
+
+    def objective(**kw):
+        return F._Objective(ghum, views, quick_config(**kw).validate(), kpm, F._Losses())
+
+    staged = objective(pose_prior="flow")
+    assert staged.latent_mode() == "staged"
+    assert isinstance(staged.angle_prior, GaussianPosePrior)
+    assert [staged.latent_prior(s) is kinematic for s in F.STAGES] == [False, False, False, True]
+    every = objective(pose_prior="flow", pose_latent=True)
+    assert all(every.latent_prior(s) is kinematic for s in F.STAGES)
+    assert every.angle_prior is every.prior
+    angles = objective(pose_prior="flow", pose_latent=False)
+    assert all(angles.latent_prior(s) is None for s in F.STAGES)
+    assert objective(pose_prior="gaussian").latent_mode() is False
+    with pytest.raises(InputError, match="pose_latent must be one of"):
+        quick_config(pose_prior="flow", pose_latent="sometimes").validate()
+    with pytest.raises(InputError, match="needs a flow pose prior"):
+        objective(pose_prior="gaussian", pose_latent="staged")
+
+    # the angle-space stages' objective: the Gaussian prior's value, gradient vs differences
+    start = p.numpy()
+    free = F._free_theta(ghum, ["body"])
+    start.theta[0, free] = ghum.skeleton.clamp(start.theta[0] + 0.15)[free]
+    lower, upper = ghum.joint_limits
+    lay = F._Layout(base=start, theta_free=free, root_free=True, R_ref=F._rot_xyz(start.theta[0, :3]),
+                    trans_free=True, beta_b_free=False, beta_f_free=False, lower=lower, upper=upper,
+                    beta_bound=5.0, latent=staged.latent_prior("body"))
+    assert not lay.latent_blocks
+    x = lay.x0()
+    _, g, values = staged(lay, x, {"pose_prior"}, 0)
+    theta = F._jit_float(start.theta[0])
+    expect = float(GaussianPosePrior(ghum.skeleton).nll(mi_tensor(theta, start.theta.shape)).numpy()[0])
+    assert values["pose_prior"] == pytest.approx(quick_config().w_pose_prior * expect, rel=1e-4)
+    for i in np.argsort(-np.abs(g))[:3]:
+        e = np.zeros(lay.size)
+        e[i] = 1e-3
+        fd = (staged(lay, x + e, {"pose_prior"}, 0, grad=False)[0]
+              - staged(lay, x - e, {"pose_prior"}, 0, grad=False)[0]) / 2e-3
+        assert fd == pytest.approx(g[i], rel=0.02), (i, fd, g[i])
+
+
+def mi_tensor(flat, shape):
+    import mitsuba as mi
+
+    return mi.TensorXf(flat, tuple(shape))
+
+
+@pytest.mark.slow
+def test_flow_prior_recovers_at_least_as_well_as_no_prior(ghum):
+    """Monocular keypoint-only recovery of a held-out mocap pose (96 px, 3 inits, short
+    budgets): the flow-prior fit's body joints are no worse than the no-prior fit's."""
+    from ghum_dr.keypoints import keypoints_numpy
+    from ghum_dr.prior import load_mocap_poses
+
+    from test_fit import ring_cameras, true_params
+
+    p = true_params(ghum, seed=21)
+    frames = load_mocap_poses("test")
+    p.theta[0, 3:] = ghum.skeleton.clamp(frames[len(frames) // 3])[3:]
+    out = ghum(p)
+    cam = ring_cameras(1, 96)[0]
+    pts = cam.project(keypoints_numpy(ghum, out, KP_SET)[0])
+    targets = [FitTargets(camera=cam, keypoints={KP_SET: (pts, np.ones(len(pts)))})]
+    body = [i for i, j in enumerate(ghum.skeleton.joints) if j.group == "body"]
+    truth = out.joints.numpy()[0][body]
+
+    def error_mm(**kw):
+        r = fit(ghum, targets, quick_config(inits=("rest", "turn_left", "turn_right"), top_k=2,
+                                            global_iterations=30, body_iterations=60,
+                                            shape_iterations=40, full_iterations=30, **kw))
+        return np.linalg.norm(r.joints[body] - truth, axis=1).mean() * 1e3
+
+    none, flow = error_mm(w_pose_prior=0.0), error_mm(pose_prior="flow")
+    assert flow <= none + 2.0, (flow, none)

@@ -48,7 +48,8 @@ def add_fit_command(subparsers) -> argparse.ArgumentParser:
                    help="initial configurations to start from (default: all six)")
     p.add_argument("--pose-prior", default=None, choices=("gaussian", "flow"),
                    help="pose prior: diagonal Gaussian (default) or the normalizing-flow priors "
-                        "(optimises body and hands in the flow's latent space)")
+                        "(angle-space stages under the Gaussian prior, then body and hands refined "
+                        "in the flow's latent space)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p

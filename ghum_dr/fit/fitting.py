@@ -79,6 +79,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -127,6 +128,10 @@ _RENDER_TERMS = ("silhouette", "parts")
 TERMS = ("silhouette", "parts", "keypoints", "joint_limits", "pose_prior", "latent", "expression")
 #: Names FitConfig.pose_prior accepts besides a PosePrior object.
 POSE_PRIORS = ("gaussian", "flow")
+#: Values of FitConfig.pose_latent (None = "staged" for flow priors, angle space otherwise).
+POSE_LATENT = (None, "staged", True, False)
+#: Stages that optimise in the flow's latent space under pose_latent="staged".
+STAGED_LATENT_STAGES = ("full",)
 
 
 # ============================================================================ public data
@@ -169,10 +174,15 @@ class FitConfig:
     translation is kept: no estimate). pose_prior: a :class:`ghum_dr.losses.PosePrior`, or
     ``"gaussian"`` (:class:`ghum_dr.losses.GaussianPosePrior` of the model's skeleton, the
     default) or ``"flow"`` (:class:`ghum_dr.losses.FlowPosePrior`, the shipped
-    normalizing-flow priors). pose_latent: optimise the body (48 angles) and hand (25 each)
-    angles in the flow's latent space, theta = f(z), with the prior term 0.5 |z|^2 plus the
-    ambient Gaussian of the other angles (face, root excluded, fixed body joints), the
-    paper's hybrid; None = latent whenever the prior is a flow.
+    normalizing-flow priors). pose_latent (flow priors only): where the body (48 angles) and
+    hand (25 each) angles are optimised in the flow's latent space, theta = f(z), with the
+    prior term 0.5 |z|^2 plus the ambient Gaussian of the other angles (face, fixed body
+    joints; root excluded), the paper's hybrid. ``"staged"`` (what None means for a flow):
+    the ``global`` / ``body`` / ``shape`` stages run in angle space under the Gaussian prior
+    (as with ``pose_prior="gaussian"``, same weight), then the init scoring and the ``full``
+    stage refine in the latent space, starting from z = f^-1(theta) of those angles;
+    True: latent space in every stage; False: angle space with the flow's density
+    (:class:`ghum_dr.losses.FlowPosePrior`) in every stage.
     """
 
     optimizer: str = "lbfgsb"
@@ -210,7 +220,7 @@ class FitConfig:
     progress: bool = True
     init_params: Params | None = None
     pose_prior: object | None = None
-    pose_latent: bool | None = None
+    pose_latent: bool | str | None = None
 
     def validate(self) -> "FitConfig":
         if self.optimizer not in OPTIMIZERS:
@@ -239,6 +249,8 @@ class FitConfig:
         if self.pose_prior is not None and not isinstance(self.pose_prior, str) \
                 and not callable(getattr(self.pose_prior, "nll", None)):
             raise InputError("pose_prior must have an nll(theta) method (ghum_dr.losses.PosePrior).")
+        if self.pose_latent not in POSE_LATENT:
+            raise InputError(f"pose_latent must be one of {POSE_LATENT}, got {self.pose_latent!r}.")
         return self
 
 
@@ -1049,6 +1061,9 @@ class _Objective:
         self.model, self.views, self.config, self.kpm, self.losses = model, views, config, kpm, losses
         self.lower, self.upper = model.joint_limits
         self.prior = losses.pose_prior(model.skeleton, config.pose_prior)
+        # the prior of angle-space stages: under "staged" latent fitting, the Gaussian prior
+        self.angle_prior = (losses.pose_prior(model.skeleton, "gaussian")
+                            if self.latent_mode() == "staged" else self.prior)
         self._silhouettes = None
         self._parts = None
         self.sil_views = [i for i, v in enumerate(views) if v.mask is not None and v.parts is None]
@@ -1175,21 +1190,29 @@ class _Objective:
         return float(sum(values.values())), g, values
 
     def _pose_prior(self, layout, xf, theta):
-        """prior.nll(theta), or with latent blocks 0.5 |z|^2 + the ambient Gaussian."""
+        """angle_prior.nll(theta), or with latent blocks 0.5 |z|^2 + the ambient Gaussian."""
         if not layout.latent_blocks:
-            return self.prior.nll(theta)
+            return self.angle_prior.nll(theta)
         total = layout.latent.ambient_nll(theta)
         for _, z in layout.latent_z(xf):
             total = total + 0.5 * dr.sum(dr.square(z.array))
         return total
 
-    def latent_prior(self):
-        """The KinematicPrior to optimise in, when the config asks for latent fitting."""
+    def latent_mode(self):
+        """The latent mode of the config: "staged", True (latent in every stage) or False."""
         kinematic = getattr(self.prior, "kinematic", None)
-        use = self.config.pose_latent if self.config.pose_latent is not None else kinematic is not None
-        if use and kinematic is None:
-            raise InputError("pose_latent=True needs a flow pose prior (pose_prior='flow').")
-        return kinematic if use else None
+        mode = self.config.pose_latent
+        if mode is None:
+            mode = "staged" if kinematic is not None else False
+        if mode and kinematic is None:
+            raise InputError(f"pose_latent={mode!r} needs a flow pose prior (pose_prior='flow').")
+        return mode
+
+    def latent_prior(self, stage: str = "full"):
+        """The KinematicPrior to optimise in during ``stage``, or None for angle space."""
+        mode = self.latent_mode()
+        use = mode is True or (mode == "staged" and stage in STAGED_LATENT_STAGES)
+        return self.prior.kinematic if use else None
 
     def _keypoint_term(self, out, torso_only: bool):
         cfg = self.config
@@ -1487,7 +1510,7 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
     s = model.skeleton
     lower, upper = model.joint_limits
     obs = _observations(views, kpm)
-    latent = objective.latent_prior()
+    latent = objective.latent_prior("full")
 
     has_hand = {g: any(k in v.keypoints and v.keypoints[k][1].max() > 0 for v in views)
                 for k, g in _HAND_SETS.items()}
@@ -1509,14 +1532,7 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
             pose = _init_pose(model, name, views[0].camera)
             pose.translation[0] = _estimate_translation(model, kpm, views, obs, pose)
             starts[name] = pose
-    for name, pose in starts.items():
-        joints = model(pose).joints.numpy()[0]
-        for v in views:
-            try:
-                check_camera_sees(v.camera, joints)
-            except InputError as error:
-                raise InputError(f"view {v.name}: the camera does not see the body placed from "
-                                 f"the targets (init {name!r}): {error}") from None
+    starts, unseen = _starts_in_view(model, views, starts)
     t_init = time.perf_counter()
 
     history: list = []
@@ -1535,7 +1551,7 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
                          beta_b_free=stage in ("shape", "full") and config.fit_shape,
                          beta_f_free=stage in ("shape", "full") and fit_face,
                          lower=lower, upper=upper, beta_bound=config.beta_bound,
-                         latent=latent)
+                         latent=objective.latent_prior(stage))
         bar = bar_cls(total=budget, desc=f"fit {init}/{stage}", leave=False) if bar_cls else None
         record = _Recorder(history, init, stage, bar)
         t0 = time.perf_counter()
@@ -1617,7 +1633,7 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
     timings["render_evaluations"] = objective.render_evaluations
     if timings.get("full_evaluations"):
         timings["seconds_per_render_iteration"] = timings["full"] / timings["full_evaluations"]
-    notes = []
+    notes = [f"init {name!r} skipped: {why}" for name, why in unseen.items()]
     if objective.has_mask and not objective.has_keypoints:
         notes.append("no keypoints: global and body stages used the silhouette")
     for name in scores:
@@ -1630,6 +1646,31 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
                      view_names=[v.name for v in views], targets=targets,
                      projected_keypoints=projected, notes=notes, stages=stage_log,
                      view_keypoints=[v.keypoints_full for v in views])
+
+
+def _starts_in_view(model, views, starts: dict) -> tuple[dict, dict]:
+    """Keep the initial configurations every camera sees; return them and, per dropped
+    init, why. A start pose can leave a tight crop (``arms_up`` raises the hands above the
+    head) while the others fit: only when no start is seen is the input at fault, and then
+    :class:`InputError` says why for the first one."""
+    kept, unseen = {}, {}
+    for name, pose in starts.items():
+        joints = model(pose).joints.numpy()[0]
+        for v in views:
+            try:
+                check_camera_sees(v.camera, joints)
+            except InputError as error:
+                unseen[name] = (f"view {v.name}: the camera does not see the body placed from "
+                                f"the targets (init {name!r}): {error}")
+                break
+        else:
+            kept[name] = pose
+    if not kept:
+        raise InputError(next(iter(unseen.values())))
+    if unseen:
+        warnings.warn(f"fit: init(s) {sorted(unseen)} skipped, the camera does not see them "
+                      f"(see FitResult.notes)", stacklevel=3)
+    return kept, unseen
 
 
 def _full_layout(model, params, groups, config, fit_face, lower, upper, latent=None) -> _Layout:
