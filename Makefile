@@ -33,6 +33,7 @@ bench-all: bench
 	$(BIN)/python benchmarks/bench_prior.py --out benchmarks/results
 	$(BIN)/python benchmarks/bench_train.py --out benchmarks/results
 	$(BIN)/python benchmarks/bench_register.py --out benchmarks/results --world out/world
+	$(BIN)/python benchmarks/bench_register_fusion.py --out benchmarks/results --world out/world
 
 assets: setup
 	$(BIN)/python -m ghum_dr.template.build

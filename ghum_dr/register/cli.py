@@ -3,6 +3,7 @@
     ghum-dr register SCAN [SCAN ...] [--kind body|head|hand_l|hand_r] [--model ghum|ghuml]
                      [--units m|cm|mm|auto] [--landmarks L.json] --out DIR
     ghum-dr register --world DIR [--split test] [--kinds body ...] [--limit N] --out DIR
+    ghum-dr register --world DIR --subject-fusion [--fusion-closeups neutral ...] --out DIR
 
 Single scans (PLY/OBJ mesh or point cloud) write ``<out>/<scan stem>/``; ``--world`` runs
 over a scan-world dataset (``ghum_dr.world``), writes ``<out>/<item id>/`` per item with
@@ -10,6 +11,8 @@ metrics against the world's ground truth, and keeps ``<out>/manifest.json`` up t
 whose ``registration.npz`` and ``metrics.json`` exist and are newer than the scan are
 skipped (resumable; a regenerated world item is registered again); ``--limit``
 bounds the number registered in one call (chunks under a time budget).
+``--subject-fusion`` instead fuses each subject's rest shape from its neutral scans and
+registers its other scans with the pull towards it (:mod:`ghum_dr.register.fusion`).
 
 Scans get landmarks detected on Mitsuba renders (MediaPipe, :mod:`ghum_dr.register.landmarks`;
 ``--no-detect`` turns it off); scans without colour are rendered uniformly grey (shading
@@ -31,7 +34,8 @@ NOT_A_PERSON_CHAMFER_MM = 25.0
 NOT_A_PERSON_OUTLIERS = 0.3
 # Bumped when the solver changes results: batch mode redoes items registered by another.
 # 3: landmark-driven articulated pose starts (+ the rigid one) + landmark outlier rejection.
-SOLVER_VERSION = 3
+# 4: softer ACAP schedule (10 rounds to 3e-5), CG solves, principal-axis close-up starts.
+SOLVER_VERSION = 4
 
 
 def add_register_command(subparsers) -> argparse.ArgumentParser:
@@ -52,6 +56,11 @@ def add_register_command(subparsers) -> argparse.ArgumentParser:
                    help="do not detect landmarks on renders (ICP only, or --landmarks)")
     p.add_argument("--views", type=int, default=8, help="landmark renders per sphere radius (3 radii)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--subject-fusion", action="store_true",
+                   help="with --world: per subject, fuse a rest shape from its neutral scans, then register "
+                        "its posed scans with a pull to it (--limit counts subjects)")
+    p.add_argument("--fusion-closeups", nargs="+", default=["neutral"], metavar="POSE_KIND",
+                   help="pose kinds of the close-ups fused with the neutral body (default neutral)")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -65,6 +74,10 @@ def run_register_command(args) -> int:
         return 2
     model = ghum_dr.load(args.model)
     try:
+        if args.world is not None and args.subject_fusion:
+            from ghum_dr.register.fusion import run_fusion_command
+
+            return run_fusion_command(args, model)
         if args.world is not None:
             return _run_world(args, model)
         landmarks = load_landmarks(args.landmarks, model) if args.landmarks else None

@@ -5,14 +5,17 @@
 Three stages, all Gauss-Newton / Levenberg-Marquardt on closed-form Jacobians (numpy +
 scipy.sparse), closest points re-computed from spatial indices at every outer iteration:
 
-1. **Initial alignment**: root yaw (4 starts for a body, unless landmarks fix it) and
-   translation, rigid LM on the ICP terms; the start with the lowest cost wins.
+1. **Initial alignment**: root yaw (4 starts for a body, unless landmarks fix it; a
+   close-up without landmarks starts from its principal axes, see
+   :func:`_principal_axis_rotations`) and translation, rigid LM on the ICP terms; the
+   start with the lowest cost wins.
 2. **Parametric fit**: pose theta (joint limits by projection), translation and body shape
    beta_b of the model's own shape space, LM on ICP + landmark terms and a weak pose prior.
    Its rest shape is the ACAP reference ``x0`` below.
 3. **Free-form ACAP**: per-vertex affine maps (A_i, b_i) and rest vertices X-bar under the
-   ACAP energy (:mod:`ghum_dr.register.acap`), alternated with pose updates; the data
-   weight is annealed upwards so the deformation starts stiff.
+   ACAP energy (:mod:`ghum_dr.register.acap`), alternated with pose updates; the ACAP
+   stiffness is annealed downwards (1 -> 3e-5) so the deformation starts stiff; each
+   Gauss-Newton system is solved by conjugate gradients (:func:`solve_spd`).
 
 Data terms (eq. 2): point-to-plane residuals ``n . (B_i(X*) - Y_i)`` from scan points to
 their closest points on the posed mesh (n: mesh normal there), plus the reverse direction
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 
 import numpy as np
 import scipy.sparse as sp
@@ -61,7 +65,7 @@ class RegisterConfig:
     sample_points: int = 20000        # scan points per ICP iteration (all points in the last one)
     init_iterations: int = 4          # rigid LM iterations per start
     param_iterations: int = 12        # stage 2 LM iterations
-    acap_rounds: int = 4              # stage 3 (shape solve + pose update) rounds
+    acap_rounds: int = 10             # stage 3 (shape solve + pose update) rounds
     gate_start: float = 0.10          # correspondence distance gate, annealed to gate_end
     gate_end: float = 0.02
     robust_scale: float = 0.005       # Geman-McClure scale of ICP residuals (at least gate / 3)
@@ -76,8 +80,17 @@ class RegisterConfig:
     pose_prior: float = 1e-8          # weak L2 on theta, rad^-2 (relative to the mean ICP residual^2, m^2)
     shape_prior: float = 1e-8         # L2 on beta_b (same scale)
     acap_weights: tuple = (1.0, 1.0, 1.0)   # (eq. 4, eq. 5, eq. 6) before scaling by edge length
-    acap_stiffness: tuple = (1.0, 0.1, 0.02, 0.01)  # ACAP weight per round (annealed)
+    # ACAP weight per round, annealed (the last repeats). Measured on a noise-free GHUML world
+    # body: ending at 1e-2 (4 rounds) leaves ICP 1.75 mm; at 3e-5 0.80 mm and a lower vertex
+    # error (2.8 mm); at 1e-5 0.73 mm, but vertices slide along the surface (3.9 mm)
+    acap_stiffness: tuple = (1.0, 0.1, 0.01, 1e-3, 3e-4, 1e-4, 1e-4, 3e-5)
+    closeup_stiffness_floor: float = 3e-4  # close-ups stop annealing here: all their data sits on one
+                                      # region, so per vertex it weighs more; measured on a noise-free
+                                      # head: 3e-5 gives ICP 0.32 / vertex error 3.9 mm, 3e-4 0.39 / 2.9 mm
+    acap_pose_iterations: int = 1     # pose LM iterations after each ACAP round
+    cg_rtol: float = 1e-4             # relative residual of the ACAP stage's conjugate-gradient solve
     param_starts: int = 1             # stage-1 starts carried through stage 2 (best kept; 2 measured no better)
+    closeup_starts: int = 3           # the same for a close-up without landmarks (principal-axis starts)
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
     seed: int = 0
 
@@ -353,6 +366,10 @@ def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, st
     H = (Jd.T @ W @ Jd) + stiffness * (Ja.T @ Ja)
     g = Jd.T @ (weight / scale * r) + stiffness * (Ja.T @ ra)
     diag = np.full(12 * V, 1e-9)
+    # vertices a close-up does not see are held by ACAP alone: damp their steps a little so
+    # the system stays well conditioned for conjugate gradients
+    unseen = np.flatnonzero(~prob.region)
+    diag[9 * V + (3 * unseen[:, None] + np.arange(3)).ravel()] += 1e-2 * stiffness
     if rest_prior is not None and prob.config.rest_prior > 0:
         w = prob.config.rest_prior / V
         diag[9 * V:] += w
@@ -371,9 +388,21 @@ def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, st
         wl = prob.landmark_scale
         H = H + wl * (Jl.T @ Jl)
         g = g + wl * (Jl.T @ lr[:3 * L])
-    H = (H + sp.diags(diag)).tocsc()
-    step = spla.spsolve(H, -g)
-    return z + step
+    H = (H + sp.diags(diag)).tocsr()
+    return z + solve_spd(H, -g, rtol=prob.config.cg_rtol)
+
+
+def solve_spd(H: sp.spmatrix, b: np.ndarray, rtol: float = 1e-4, maxiter: int = 3000) -> np.ndarray:
+    """Solve the symmetric positive definite sparse system ``H x = b`` (n, n) by conjugate
+    gradients with a Jacobi preconditioner, to relative residual ``rtol``. On the GHUM
+    ACAP system (162k unknowns, 3.6M non-zeros) SuperLU's direct solve takes ~40 s CPU; CG
+    takes 2-10 s depending on the stiffness. An inexact Gauss-Newton step is enough: the
+    next round re-linearises (the closest points move anyway)."""
+    d = H.diagonal()
+    d = np.where(d > 0, d, 1.0)
+    M = spla.LinearOperator(H.shape, matvec=lambda v: v / d, dtype=np.float64)
+    x, _ = spla.cg(H, b, rtol=rtol, maxiter=maxiter, M=M)
+    return x
 
 
 def _edge_length(vertices, edges) -> float:
@@ -423,7 +452,19 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     free = np.arange(n_all)
     all_landmarks = prob.landmarks
     best = None
-    for k, (_, theta, translation) in enumerate(starts[:max(config.param_starts, 1)]):
+    n_starts = max(config.param_starts, 1)
+    if init is None and kind != "body" and len(prob.landmarks) < 4:
+        n_starts = max(n_starts, config.closeup_starts)
+        init_kind = "principal axes (no landmarks)"
+        warnings.warn(f"register_scan: {kind} close-up with {len(prob.landmarks)} landmarks: started from the "
+                      f"scan's principal axes (8 rigid starts per finger pose, the best {n_starts} fitted articulated), "
+                      "which can confuse symmetric poses; supply landmarks if the result is wrong.",
+                      stacklevel=2)
+    elif init is None:
+        init_kind = "landmarks" if len(prob.landmarks) >= 4 else "yaw starts (no landmarks)"
+    else:
+        init_kind = "given"
+    for k, (_, theta, translation) in enumerate(starts[:n_starts]):
         prob.landmarks = all_landmarks
         dropped = drop_landmark_outliers(prob, prob.art.pose(stage1_rest(beta0), theta, translation))
         if rest_prior is None:
@@ -453,6 +494,8 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     A, rest = acap.split(z)
     for k in range(config.acap_rounds):
         stiffness = config.acap_stiffness[min(k, len(config.acap_stiffness) - 1)]
+        if kind != "body":
+            stiffness = max(stiffness, config.closeup_stiffness_floor)
         last = k == config.acap_rounds - 1
         ids = prob.sample(None if last else config.sample_points)
         posed = prob.art.pose(rest, theta, translation)
@@ -461,14 +504,16 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
         A, rest = acap.split(z)
         history.append({"stage": "acap", "iteration": k, "stiffness": stiffness,
                         "acap_energy": acap.energy(z), "n_rows": int(len(rows[0]))})
-        theta, translation, _ = _lm_pose(prob, lambda b: rest, theta, translation, beta, free, 2,
-                                         lambda it: config.gate_end, True, None, history, "acap_pose")
+        theta, translation, _ = _lm_pose(prob, lambda b: rest, theta, translation, beta, free,
+                                         config.acap_pose_iterations, lambda it: config.gate_end, True, None,
+                                         history, "acap_pose")
     timings["acap_s"] = time.perf_counter() - t0
     posed = prob.art.pose(rest, theta, translation)
     timings["total_s"] = time.perf_counter() - start
     return Registration(posed.vertices, rest.copy(), theta, translation, beta, A.copy(), model.name, history,
                         {"timings": timings, "scan": scan_report, "kind": kind,
-                         "n_landmarks": len(prob.landmarks), "n_landmarks_dropped": n_dropped})
+                         "n_landmarks": len(prob.landmarks), "n_landmarks_dropped": n_dropped,
+                         "init": init_kind})
 
 
 def _initial_alignment(prob: _Problem, rest_fn, beta, history):
@@ -502,6 +547,17 @@ def _initial_alignment(prob: _Problem, rest_fn, beta, history):
             theta[root_dofs] = (Rotation.from_rotvec(yaw * up) * base).as_euler("XYZ")
             starts.append((theta, True))
         starts.append((starts[0][0], False))   # the rigid start alone: landmark noise can bend a mild pose wrongly
+    elif prob.kind != "body":
+        # a close-up without landmarks (MediaPipe often finds no hand in renders of a lone
+        # hand): the region's principal axes matched to the scan's, under every sign /
+        # minor-axis-order ambiguity, refined by rigid ICP; the best start wins below
+        frame = prob.art.frames[0]
+        for hand in _closeup_hand_poses(prob):
+            posed_hand = prob.art.pose(rest, hand, np.zeros(3))
+            for R in _principal_axis_rotations(posed_hand.vertices[prob.region], prob.scan.points):
+                theta = hand.copy()
+                theta[root_dofs] = Rotation.from_matrix(frame.T @ R @ frame).as_euler("XYZ")
+                starts.append((theta, False))
     else:
         axes = prob.art.dof_axes(posed0)[root_dofs]
         yaw_dof = root_dofs[np.argmax(np.abs(axes[:, 1]))]
@@ -588,6 +644,43 @@ def _landmark_points(prob: _Problem, posed: Posed) -> np.ndarray:
     pts = [np.einsum("c,cd->d", b, posed.vertices[prob.faces[t]]) for t, b, _ in prob.landmarks.surface]
     pts += [_joint_point(posed.joints, e) for e in prob.landmarks.joints]
     return np.asarray(pts).reshape(-1, 3)
+
+
+CLOSEUP_HAND_STARTS = ("relaxed", "fist")   # finger poses tried for a hand close-up without landmarks
+
+
+def _closeup_hand_poses(prob: _Problem) -> list:
+    """Start poses (n_dofs,) for a close-up without landmarks: a hand in each of
+    :data:`CLOSEUP_HAND_STARTS` (the hand-pose library of ``ghum_dr.prior``: from straight
+    fingers, articulated ICP often puts a curled finger into its neighbour's place), a head
+    in the rest pose."""
+    if prob.kind not in ("hand_l", "hand_r"):
+        return [np.zeros(prob.n_dofs)]
+    from ghum_dr.world.poses import gesture_pose
+
+    side = prob.kind[-1]
+    return [np.clip(gesture_pose(name, side, skeleton=prob.model.skeleton), prob.lower, prob.upper)
+            for name in CLOSEUP_HAND_STARTS]
+
+
+def _principal_axis_rotations(source: np.ndarray, target: np.ndarray) -> list:
+    """Rotations (3, 3) taking the principal axes of ``source`` points (N, 3) onto those of
+    ``target`` (M, 3): the 4 proper sign choices, for the two orders of the minor axes
+    (their spread is often similar: a fist, a head) = 8 candidates."""
+    def axes(points):
+        _, vectors = np.linalg.eigh(np.cov((points - points.mean(0)).T))
+        return vectors[:, ::-1]                      # columns: major, middle, minor
+
+    a, b = axes(source), axes(target)
+    out = []
+    for order in ((0, 1, 2), (0, 2, 1)):
+        for s0, s1 in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+            signs = np.array([s0, s1, 1.0])
+            bb = b[:, order] * signs
+            if np.linalg.det(bb @ a.T) < 0:
+                bb[:, 2] *= -1
+            out.append(bb @ a.T)
+    return out
 
 
 def _kabsch(source: np.ndarray, target: np.ndarray) -> np.ndarray:

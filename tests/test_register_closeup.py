@@ -1,0 +1,55 @@
+"""Landmark-free close-up starts (principal axes + hand-pose library) and the sparse
+conjugate-gradient solve of the ACAP stage."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from ghum_dr.register import RegisterConfig, Scan, register_scan
+from ghum_dr.register.register import _principal_axis_rotations, solve_spd
+
+
+def test_principal_axes_find_a_rotated_cloud(rng):
+    """One of the 8 candidates is the rotation that made the cloud (axes well separated)."""
+    source = rng.normal(size=(4000, 3)) * [0.10, 0.05, 0.02]
+    R = Rotation.from_rotvec([0.4, -1.9, 0.7]).as_matrix()
+    target = source @ R.T + [0.3, 1.0, -0.2]
+    candidates = _principal_axis_rotations(source, target)
+    assert len(candidates) == 8
+    assert all(np.isclose(np.linalg.det(c), 1.0) for c in candidates)
+    assert min(np.linalg.norm(c - R) for c in candidates) < 0.05
+
+
+def test_solve_spd_matches_a_direct_solve(rng):
+    n = 600
+    A = sp.random(n, n, density=0.01, random_state=1) + sp.eye(n)
+    H = (A.T @ A + 1e-3 * sp.eye(n)).tocsr()
+    b = rng.normal(size=n)
+    np.testing.assert_allclose(solve_spd(H, b, rtol=1e-10), spla.spsolve(H.tocsc(), b), rtol=1e-6, atol=1e-8)
+
+
+@pytest.mark.slow
+def test_hand_closeup_without_landmarks(ghuml):
+    """A fisted left hand, turned arbitrarily, scanned alone (no landmarks: MediaPipe finds
+    no hand in renders of a lone fist): the principal-axes / hand-pose starts register it."""
+    from ghum_dr.world.poses import gesture_pose
+
+    theta = gesture_pose("fist", "l", skeleton=ghuml.skeleton)
+    theta[:3] = [0.8, -1.2, 0.4]
+    p = ghuml.sample(seed=2, pose_scale=0.0)
+    p.theta[0] = np.clip(theta, *ghuml.joint_limits)
+    p.translation[0] = [0.1, 1.1, 0.0]
+    p.beta_f[:] = 0
+    truth = ghuml(p).vertices.numpy()[0].astype(np.float64)
+    mesh = trimesh.Trimesh(truth, ghuml.faces, process=False)
+    points, face = trimesh.sample.sample_surface(mesh, 60000, seed=0)
+    keep = ghuml.hand_l_mask[ghuml.faces[face]].all(1)               # the hand only, a cropped scan
+    scan = Scan(points[keep], mesh.face_normals[face[keep]])
+    config = RegisterConfig(sample_points=4000, param_iterations=8, acap_rounds=2, init_iterations=3)
+    with pytest.warns(UserWarning, match="principal axes"):
+        reg = register_scan(scan, ghuml, kind="hand_l", config=config)
+    assert reg.report["init"] == "principal axes (no landmarks)"
+    error = np.linalg.norm(reg.vertices - truth, axis=1)[ghuml.hand_l_mask]
+    assert error.mean() < 4e-3, error.mean()
