@@ -5,7 +5,7 @@
     ghum-dr skeleton
     ghum-dr fit IMAGE [IMAGE ...] [--keypoints K.json ...] [--masks M.png ...] [--cameras C.json]
     ghum-dr synth --n N --out DIR [--seed S] [--config FILE] [--workers K] [--ray [ADDRESS]]
-    ghum-dr export PARAMS.npz --out BODY.glb [--animate] [--fps F]   (rigged glTF 2.0)
+    ghum-dr export PARAMS.npz --out BODY.glb [--model NAME] [--animate] [--fps F]   (rigged glTF 2.0)
     ghum-dr train CONFIG.json [--out DIR] [--install]
     ghum-dr build-assets [--out DIR]
     ghum-dr world --subjects N --poses M --out DIR [--seed S] [--heads H] [--hands K] [--overwrite]

@@ -349,11 +349,11 @@ def _point_order():
 
 def build_keypoints(model=None) -> dict:
     """The keypoint definitions as a JSON-ready dict (deterministic), from the GHUM model
-    (``ghum_dr.load('ghum')`` when ``model`` is None)."""
+    (the artist's, ``ghum_dr.load('ghum-artist')``, when ``model`` is None)."""
     if model is None:
         from ghum_dr.model_drjit import load
-        model = load("ghum")
-    if model.name != "ghum":
+        model = load("ghum-artist")
+    if model.name.split("-")[0] != "ghum":
         raise ValueError("Keypoints are defined on GHUM; other models map them at load.")
     mesh = _Mesh(model)
     points = {}
@@ -544,7 +544,7 @@ def _surface_on_model(model, kset: KeypointSet):
 
 def _is_ghum_topology(model) -> bool:
     data = keypoint_definitions()
-    return (model.name == "ghum" and len(model.faces) == data["n_faces"]
+    return (model.name.split("-")[0] == "ghum" and len(model.faces) == data["n_faces"]  # artist or trained
             and model.n_vertices == data["n_vertices"])
 
 

@@ -1,5 +1,10 @@
 """The Dr.Jit forward model: correctness against the numpy reference, gradients, symmetry,
-locality of every DOF, skinning validity and bad-input errors."""
+locality of every DOF, skinning validity and bad-input errors.
+
+Tests of properties every model has run on ``any_model`` (artist and trained, named
+explicitly) or on the default ``ghum`` / ``model`` fixtures (whatever ``load("ghum")`` is);
+artist-only properties (a symmetric template, no pose-space deformation) on
+``artist_model``."""
 import numpy as np
 import pytest
 
@@ -7,39 +12,90 @@ import drjit as dr
 from drjit.llvm.ad import TensorXf
 
 import ghum_dr
-from ghum_dr.kinematics import forward_kinematics, skin
+from ghum_dr.kinematics import forward_kinematics, local_rotations, skin
+from ghum_dr.model_drjit import PSD_GROUPS
 from conftest import rest_params
 
 FIELDS = ("theta", "translation", "beta_b", "beta_f")
 
 
-def numpy_reference(model, p):
-    """Eqs. (1)-(3) in float64 numpy from the model's arrays."""
+def _decode(a, prefix, beta):
+    """A VAE decoder's hidden layers g(beta) (PReLU MLP) from the asset arrays; identity
+    for a linear space."""
+    x = beta
+    for l in range(sum(k.startswith(f"{prefix}_w") for k in a)):
+        x = x @ a[f"{prefix}_w{l}"].astype(float) + a[f"{prefix}_b{l}"].astype(float)
+        x = np.maximum(x, 0) + a[f"{prefix}_a{l}"].astype(float) * np.minimum(x, 0)
+    return x
+
+
+def _psd_offsets(model, theta):
+    """Pose-space deformation (B, V, 3) from the asset arrays (zero without a PSD): features
+    R_j - I, 4 group-masked ReLU layers summed minus the rest response, (projection), output."""
     a = model.arrays
+    if "psd_hidden_weight" not in a:
+        return 0.0
+    s = model.skeleton
+    features = (local_rotations(s, theta) - np.eye(3)).reshape(len(theta), -1)
+    groups = np.repeat([j.group for j in s.joints], 9)
+    weight, bias = a["psd_hidden_weight"].astype(float), a["psd_hidden_bias"].astype(float)
+    hidden = sum(np.maximum((features * (groups == g)) @ weight + bias, 0) for g in PSD_GROUPS)
+    hidden = hidden - len(PSD_GROUPS) * np.maximum(bias, 0)
+    if "psd_projection" in a:
+        hidden = hidden @ a["psd_projection"].astype(float)
+    return (hidden @ a["psd_output_weight"].astype(float)).reshape(len(theta), -1, 3)
+
+
+def numpy_reference(model, p):
+    """Eqs. (1)-(3) in float64 numpy from the model's asset arrays, with a trained model's
+    VAE decoders (in front of the linear bases) and PSD (added to the rest shape after the
+    joint centres are regressed, before skinning)."""
+    a = model.arrays
+    beta_b, beta_f = _decode(a, "shape_decoder", p.beta_b), _decode(a, "expression_decoder", p.beta_f)
     exp = np.zeros((model.n_expression, model.n_vertices, 3))
     exp[:, a["expression_vertices"]] = a["expression_basis"].reshape(model.n_expression, -1, 3)
-    rest = (a["vertices"].astype(float)[None] + (p.beta_b @ a["shape_basis"]).reshape(len(p.theta), -1, 3)
-            + np.einsum("bk,kvc->bvc", p.beta_f, exp))
+    rest = (a["vertices"].astype(float)[None] + (beta_b @ a["shape_basis"]).reshape(len(p.theta), -1, 3)
+            + np.einsum("bk,kvc->bvc", beta_f, exp))
     reg = np.zeros((model.skeleton.n_joints, model.n_vertices))
     np.add.at(reg, (a["regressor_rows"], a["regressor_cols"]), a["regressor_values"])
     centres = np.einsum("jv,bvc->bjc", reg, rest)
     rot, pos = forward_kinematics(model.skeleton, p.theta, p.translation, centres, a["joint_frames"].astype(float))
+    rest = rest + _psd_offsets(model, p.theta)
     return skin(rot, pos, centres, rest, a["skin_joints"], a["skin_weights"].astype(float)), pos
 
 
 @pytest.mark.parametrize("batch", [3, 9])  # per-vertex gathers / GEMM rest shape
-def test_matches_numpy_reference(model, batch):
+def test_matches_numpy_reference(any_model, batch):
+    model = any_model
     p = model.sample(batch=batch, seed=7, pose_scale=0.3)
     p.translation[:] = [[0.1, -0.2, 0.3]] * batch
     out = model(p)
     verts, joints = numpy_reference(model, p)
     assert np.abs(out.vertices.numpy() - verts).max() < 2e-5
     assert np.abs(out.joints.numpy() - joints).max() < 2e-5
+    if model.pose_correctives is not None:  # the reference's PSD term is not vacuous
+        assert np.abs(_psd_offsets(model, p.theta)).max() > 1e-4
 
 
-def test_unfrozen_path_agrees(ghum):
-    p = ghum.sample(batch=2, seed=3)
-    assert np.abs(ghum(p).vertices.numpy() - ghum(p, frozen=False).vertices.numpy()).max() < 1e-6
+def test_output_shapes_and_batch_consistency(any_model):
+    """Outputs are (B, V, 3) / (B, J, 3), and a row does not depend on the batch it is in
+    (batch 1 reads the rest shape per vertex, batch >= 8 by GEMMs)."""
+    model = any_model
+    p = model.sample(batch=9, seed=13, pose_scale=0.3)
+    p.translation[:] = np.linspace(-0.2, 0.2, 27).reshape(9, 3)
+    out = model(p)
+    assert tuple(out.vertices.shape) == (9, model.n_vertices, 3)
+    assert tuple(out.joints.shape) == (9, model.skeleton.n_joints, 3)
+    assert tuple(p.beta_b.shape) == (9, model.n_shape) and tuple(p.beta_f.shape) == (9, model.n_expression)
+    for rows in ([4], [0, 5, 8]):
+        part = model(ghum_dr.Params(*(getattr(p, f)[rows] for f in FIELDS)))
+        assert np.abs(part.vertices.numpy() - out.vertices.numpy()[rows]).max() < 2e-6
+        assert np.abs(part.joints.numpy() - out.joints.numpy()[rows]).max() < 2e-6
+
+
+def test_unfrozen_path_agrees(any_model):
+    p = any_model.sample(batch=2, seed=3)
+    assert np.abs(any_model(p).vertices.numpy() - any_model(p, frozen=False).vertices.numpy()).max() < 1e-6
 
 
 def test_zero_pose_reproduces_rest_mesh(model):
@@ -116,7 +172,10 @@ def test_gradients_wrt_model_parameters(ghum, name, rng):
         ghum.trainable[name] = original
 
 
-def test_mirrored_pose_gives_mirrored_mesh(model):
+def test_mirrored_pose_gives_mirrored_mesh(artist_model):
+    """Artist only: the template is symmetric; a trained mean body and PSD are not exactly
+    (measured: the trained GHUM's mean body is asymmetric by 1.5 mm)."""
+    model = artist_model
     s = model.skeleton
     p = model.sample(seed=21, pose_scale=0.4)
     p.theta[0, s.dof_joint == 0] = [0.1, 0.3, -0.2]  # root rotation too
@@ -131,16 +190,24 @@ def test_mirrored_pose_gives_mirrored_mesh(model):
     assert np.abs(b[model.mirror] * [-1, 1, 1] - a).max() < 1e-5
 
 
-def test_every_dof_moves_only_its_subtree(model):
-    """Each DOF moves some vertices, and only vertices skinned to its joint or descendants."""
-    s = model.skeleton
-    a = model.arrays
+def _subtrees(s):
+    """(J, J) bool: subtree[j, k] = k is j or a descendant of j."""
     subtree = np.eye(s.n_joints, dtype=bool)
     for j in range(s.n_joints):
         k = s.parents[j]
         while k >= 0:
             subtree[k, j] = True
             k = s.parents[k]
+    return subtree
+
+
+def test_every_dof_moves_only_its_subtree(artist_model):
+    """Each DOF moves some vertices, and only vertices skinned to its joint or descendants
+    (artist only: a trained PSD lets a joint's rotation deform vertices elsewhere)."""
+    model = artist_model
+    s = model.skeleton
+    a = model.arrays
+    subtree = _subtrees(s)
     batch = 32
     base = model(rest_params(model)).vertices.numpy()[0]
     influenced = (a["skin_weights"] > 0)
@@ -157,7 +224,29 @@ def test_every_dof_moves_only_its_subtree(model):
             assert not (moved[row] & ~allowed).any(), f"{name} moves vertices outside its subtree"
 
 
-def test_skinning_weights_valid(model):
+def test_every_dof_moves_the_mesh_and_only_its_subtree_joints(any_model):
+    """Every model, trained ones included (the PSD does not move joint centres): each DOF
+    moves some vertices, and no joint outside its subtree."""
+    model = any_model
+    s = model.skeleton
+    subtree = _subtrees(s)
+    base = model(rest_params(model))
+    for start in range(0, s.n_dofs, 64):
+        dofs = np.arange(start, min(start + 64, s.n_dofs))
+        p = rest_params(model, batch=len(dofs))
+        p.theta[np.arange(len(dofs)), dofs] = 0.2
+        out = model(p)
+        moved_joints = np.linalg.norm(out.joints.numpy() - base.joints.numpy(), axis=-1) > 1e-6
+        moved_vertices = np.linalg.norm(out.vertices.numpy() - base.vertices.numpy(), axis=-1) > 1e-6
+        for row, dof in enumerate(dofs):
+            j = s.dof_joint[dof]
+            name = f"{s.names[j]}.{'xyz'[s.dof_axis[dof]]}"
+            assert moved_vertices[row].any(), f"{name} moves no vertex"
+            assert not (moved_joints[row] & ~subtree[j]).any(), f"{name} moves joints outside its subtree"
+
+
+def test_skinning_weights_valid(any_model):
+    model = any_model
     w = model.arrays["skin_weights"]
     assert w.shape == (model.n_vertices, 4)
     assert (w >= 0).all() and np.allclose(w.sum(axis=1), 1, atol=1e-5)

@@ -19,7 +19,18 @@ from ghum_dr.synth.sample import draw_sample
 
 ROOT = Path(__file__).resolve().parents[1]
 N, SEED, SIZE = 3, 7, 64
-CONFIG = {"image_size": SIZE, "spp": 4}
+# The model is named (not the default "ghum"), so datasets and the checks that re-pose
+# their params use the same one whichever model is the default: the trained GHUM (VAE
+# decoders and PSD), the kind users get from synth.
+CONFIG = {"image_size": SIZE, "spp": 4, "model": "ghum-trained"}
+
+
+@pytest.fixture(scope="module")
+def body_model(request):
+    """The model the datasets are made with (CONFIG["model"])."""
+    from conftest import load_named
+
+    return load_named(request, CONFIG["model"])
 
 
 def digests(root) -> dict:
@@ -30,7 +41,7 @@ def digests(root) -> dict:
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
+def dataset(tmp_path_factory, body_model):
     out = tmp_path_factory.mktemp("synth") / "ds"
     summary = generate(out, N, seed=SEED, config=CONFIG, workers=1, progress=False)
     assert summary.rendered == N and summary.skipped == 0
@@ -58,6 +69,9 @@ def test_layout_and_manifest(dataset):
     assert manifest["ghum_dr_version"] == ghum_dr.__version__
     assert SynthConfig.from_dict(manifest["config"]).to_dict() == manifest["config"]
     assert manifest["config"]["image_size"] == [SIZE, SIZE]
+    assert manifest["config"]["model"] == CONFIG["model"]
+    with np.load(dataset / writer.sample_files(0)["params"]) as params:  # read by `ghum-dr export`
+        assert str(params["model"]) == CONFIG["model"]
     for i in range(N):
         for rel in writer.sample_files(i).values():
             assert (dataset / rel).is_file(), rel
@@ -69,7 +83,7 @@ def test_layout_and_manifest(dataset):
     assert rgb.shape == (SIZE, SIZE, 3) and rgb.std() > 5
 
 
-def test_mask_is_union_of_parts(dataset, ghum):
+def test_mask_is_union_of_parts(dataset, body_model):
     seen = set()
     for i in range(N):
         mask = _read_png(dataset / f"mask/{i:06d}.png")
@@ -77,26 +91,26 @@ def test_mask_is_union_of_parts(dataset, ghum):
         assert set(np.unique(mask)) <= {0, 255}
         assert mask.any(), "the body is in view"
         np.testing.assert_array_equal(mask == 255, parts > 0)
-        assert parts.max() <= len(ghum.part_names)
+        assert parts.max() <= len(body_model.part_names)
         seen |= set(np.unique(parts[parts > 0]) - 1)
     assert len(seen) >= 8  # most parts appear in 3 random views
 
 
-def test_params_keypoints_and_camera_agree(dataset, ghum):
+def test_params_keypoints_and_camera_agree(dataset, body_model):
     from ghum_dr.fit.inputs import load_cameras, load_keypoints
     from ghum_dr.keypoints import keypoints_numpy
     from ghum_dr.synth.writer import read_exr
 
     for i in range(N):
         params = ghum_dr.Params.load(dataset / f"params/{i:06d}.npz")
-        out = ghum(params)
+        out = body_model(params)
         camera = load_cameras(dataset / f"cameras/{i:06d}.json")["view0"]
         kp2d = load_keypoints(dataset / f"keypoints/{i:06d}.json")  # the fit's own reader
         kp3d = json.loads((dataset / f"keypoints3d/{i:06d}.json").read_text())
         assert kp2d.image_size == (SIZE, SIZE)
         for name, entry in kp3d["sets"].items():
             world = np.array(entry["world"])
-            np.testing.assert_allclose(world, keypoints_numpy(ghum, out, name)[0], atol=1e-6)
+            np.testing.assert_allclose(world, keypoints_numpy(body_model, out, name)[0], atol=1e-6)
             np.testing.assert_allclose(np.array(entry["camera"]), camera.to_camera(world), atol=1e-9)
             points, conf = kp2d[name]
             if name == "mediapipe_face":
@@ -120,6 +134,20 @@ def test_params_keypoints_and_camera_agree(dataset, ghum):
         assert kp2d["coco17"][1].sum() >= 1
 
 
+def test_keypoints_of_every_ghum_model_use_the_keypoint_table(body_model):
+    """On a GHUM-topology model named by any of its names (artist or trained), surface
+    keypoints are the table's triangles and barycentrics, as on ``load("ghum")`` (a check of
+    the name "ghum" once sent "ghum-trained" to the closest-point mapping: 1.3 cm off)."""
+    from ghum_dr import keypoints as K
+
+    kset = K.keypoint_set("mediapipe_pose")
+    weights = K.keypoint_weights(body_model, "mediapipe_pose")
+    surface = np.flatnonzero(np.asarray(kset.kinds) == "surface")
+    np.testing.assert_array_equal(weights.vertex_ids[surface],
+                                  body_model.faces[np.asarray(kset.triangle)[surface]])
+    np.testing.assert_allclose(weights.vertex_w[surface], np.asarray(kset.barycentric)[surface])
+
+
 def _first_hits(vertices, faces, origin, directions):
     """Ray distances to a triangle mesh (Moeller-Trumbore over all triangles, numpy)."""
     a, b, c = (vertices[faces[:, k]] for k in range(3))
@@ -140,13 +168,13 @@ def _first_hits(vertices, faces, origin, directions):
     return np.array(out)
 
 
-def test_depth_and_normals_match_the_mesh(dataset, ghum):
+def test_depth_and_normals_match_the_mesh(dataset, body_model):
     from ghum_dr.fit.inputs import load_cameras
     from ghum_dr.synth.writer import read_exr
 
     i = 0
     camera = load_cameras(dataset / f"cameras/{i:06d}.json")["view0"]
-    vertices = ghum(ghum_dr.Params.load(dataset / f"params/{i:06d}.npz")).vertices.numpy()[0]
+    vertices = body_model(ghum_dr.Params.load(dataset / f"params/{i:06d}.npz")).vertices.numpy()[0]
     depth = read_exr(dataset / f"depth/{i:06d}.exr")["Z"]
     normals = read_exr(dataset / f"normals/{i:06d}.exr")["RGB"]
     mask = _read_png(dataset / f"mask/{i:06d}.png") == 255
@@ -159,7 +187,7 @@ def test_depth_and_normals_match_the_mesh(dataset, ghum):
     uv1 = np.stack([pixels[:, 1] + 0.5, pixels[:, 0] + 0.5, np.ones(len(pixels))], axis=1)
     directions = np.linalg.solve(camera.K, uv1.T).T @ camera.R
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    t = _first_hits(vertices.astype(np.float64), ghum.faces, camera.center, directions)
+    t = _first_hits(vertices.astype(np.float64), body_model.faces, camera.center, directions)
     z = t * (directions @ camera.R[2])
     expected = np.where(np.isfinite(t), z, 0.0)
     np.testing.assert_allclose(depth[pixels[:, 0], pixels[:, 1]], expected, atol=2e-4)
@@ -170,18 +198,18 @@ def test_depth_and_normals_match_the_mesh(dataset, ghum):
     assert (n[:, 2] < 0).mean() > 0.9
 
 
-def test_sample_depends_on_seed_and_index_only(ghum):
+def test_sample_depends_on_seed_and_index_only(body_model):
     config = SynthConfig.from_dict(CONFIG)
-    later = draw_sample(ghum, config, SEED, 2)
-    draw_sample(ghum, config, SEED, 0)
-    again = draw_sample(ghum, config, SEED, 2)
+    later = draw_sample(body_model, config, SEED, 2)
+    draw_sample(body_model, config, SEED, 0)
+    again = draw_sample(body_model, config, SEED, 2)
     np.testing.assert_array_equal(later.params.theta, again.params.theta)
     np.testing.assert_array_equal(later.camera.R, again.camera.R)
     assert later.lighting == again.lighting and later.background == again.background
-    other = draw_sample(ghum, config, SEED, 3)
+    other = draw_sample(body_model, config, SEED, 3)
     assert not np.array_equal(other.params.beta_b, later.params.beta_b)
     # changing the camera ranges keeps the bodies of a seed
-    moved = draw_sample(ghum, SynthConfig.from_dict(CONFIG, camera={"distance": [5.0, 6.0]}), SEED, 2)
+    moved = draw_sample(body_model, SynthConfig.from_dict(CONFIG, camera={"distance": [5.0, 6.0]}), SEED, 2)
     np.testing.assert_array_equal(moved.params.theta, later.params.theta)
     assert np.linalg.norm(moved.camera.center - later.camera.center) > 0.5
 
@@ -211,7 +239,7 @@ def test_resume_after_kill_loses_and_duplicates_nothing(dataset, tmp_path):
     command = [sys.executable, "-m", "ghum_dr.cli", "synth", "--n", str(n), "--out", str(out),
                "--seed", str(SEED), "--size", str(SIZE), "--quiet"]
     config_file = tmp_path / "config.json"
-    config_file.write_text(json.dumps({"spp": CONFIG["spp"]}))
+    config_file.write_text(json.dumps({"spp": CONFIG["spp"], "model": CONFIG["model"]}))
     process = subprocess.Popen(command + ["--config", str(config_file)], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
@@ -303,28 +331,28 @@ def test_cli_reports_errors(tmp_path, capsys):
     assert "camera.fov_deg" in capsys.readouterr().err
 
 
-def test_pose_sources(ghum, tmp_path):
+def test_pose_sources(body_model, tmp_path):
     from ghum_dr.synth.poses import PoseSourceError, pose_source
 
     prior = pytest.importorskip("ghum_dr.prior")
     mocap = prior.load_mocap_poses()
     config = SynthConfig.from_dict(CONFIG, pose={"source": "mocap"})
-    sample = draw_sample(ghum, config, SEED, 1, pose_source(config, ghum))
-    body = np.setdiff1d(np.arange(ghum.skeleton.n_dofs), np.concatenate(
-        [ghum.skeleton.group_dofs(g) for g in ("hand_l", "hand_r", "face")]))
+    sample = draw_sample(body_model, config, SEED, 1, pose_source(config, body_model))
+    body = np.setdiff1d(np.arange(body_model.skeleton.n_dofs), np.concatenate(
+        [body_model.skeleton.group_dofs(g) for g in ("hand_l", "hand_r", "face")]))
     distance = np.abs(mocap[:, body] - sample.params.theta[0, body]).max(axis=1)
     assert distance.min() < 1e-9  # the body pose is a mocap frame
-    assert np.abs(sample.params.theta[0, ghum.skeleton.group_dofs("hand_l")]).max() > 0.05
+    assert np.abs(sample.params.theta[0, body_model.skeleton.group_dofs("hand_l")]).max() > 0.05
     flow = SynthConfig.from_dict(CONFIG, pose={"source": "flow"})
     try:
-        draw = pose_source(flow, ghum)
+        draw = pose_source(flow, body_model)
     except PoseSourceError as error:  # the trained flows are not shipped in this checkout
         assert "flow pose prior is not available" in str(error)
         with pytest.raises(PoseSourceError):
             generate(tmp_path / "flow", 1, config=flow, progress=False)
     else:
-        theta = draw_sample(ghum, flow, SEED, 0, draw).params.theta
-        assert theta.shape == (1, ghum.skeleton.n_dofs) and np.abs(theta).max() > 0
+        theta = draw_sample(body_model, flow, SEED, 0, draw).params.theta
+        assert theta.shape == (1, body_model.skeleton.n_dofs) and np.abs(theta).max() > 0
 
 
 def test_image_backgrounds(tmp_path):

@@ -14,12 +14,22 @@ What the file holds (one mesh, one skin, optionally one animation):
 - The nodes' own TRS is the pose of ``params`` row ``index``; with ``animate=True`` every row
   of ``params`` is a keyframe (``fps``): rotation channels for all joints and a translation
   channel for the root.
+- Pose-space deformation (trained models, a :class:`~ghum_dr.model_drjit.PoseSpaceDeformation`
+  as ``model.pose_correctives``): D(theta) = sum_k h_k(theta) B_k is linear in its r latents
+  h(theta) (the rank-r factorised output layer; r = 8 for the shipped models, or the H hidden
+  units when not factorised), and glTF morph targets are added to the bind positions before
+  skinning -- exactly where the model adds D(theta). So each basis row B_k (V, 3) becomes a
+  morph target (POSITION deltas in the bind frame, named ``psd_<k>``), the mesh's default
+  weights are h(theta) of the nodes' pose, and an animation also animates the mesh node's
+  ``weights`` (h of every keyframe). The model's joint centres do not depend on D.
 
-So glTF's linear blend skinning, sum_k w_k G_jk IBM_jk x~, equals the model's eq. (3) on the
-same shape: the exported posed mesh matches ``model(params)`` to float32 rounding. Not
-representable, and therefore left out: pose-space correctives D(theta) (``model.
-pose_correctives``; a warning is issued when they are set) and changing shape or expression
-over an animation (all frames must share beta_b and beta_f).
+So glTF's skinning, sum_k w_k G_jk IBM_jk (x~ + sum_m h_m B_m), equals the model's eq. (3) on
+the same shape: the exported posed mesh matches ``model(params)`` to float32 rounding (at the
+keyframes: glTF interpolates quaternions and morph weights between them). Not representable,
+and therefore left out: normal deltas of the morph targets (normals are the bind mesh's), any
+other ``pose_correctives`` callable (a warning is issued; the bind mesh has its rest-pose
+value, its pose dependence is dropped) and changing shape or expression over an animation
+(all frames must share beta_b and beta_f).
 """
 from __future__ import annotations
 
@@ -64,6 +74,20 @@ def pose_transforms(model, theta, translation, rest_joints):
     return local, trans
 
 
+def _morph_targets(model, theta):
+    """The PSD as morph targets: (bases (r, V, 3) bind-frame POSITION deltas, weights (T, r) =
+    h(theta) of every pose), or None for a model without a :class:`PoseSpaceDeformation`.
+    theta (T, n_dofs) radians."""
+    from ghum_dr.model_drjit import PoseSpaceDeformation, TensorXf
+
+    psd = model.pose_correctives
+    if type(psd) is not PoseSpaceDeformation:
+        return None
+    bases = np.asarray(psd.output_weight.numpy(), np.float64).reshape(-1, model.n_vertices, 3)
+    weights = psd.latents(TensorXf(np.asarray(theta, np.float32))).numpy().astype(np.float64)
+    return bases, weights.reshape(len(theta), len(bases))
+
+
 def _skin_arrays(model):
     """(V, 4) joint ids and weights (the model's current, possibly trained, weights;
     renormalised as glTF requires)."""
@@ -100,9 +124,12 @@ def export_gltf(path, model, params, index: int = 0, animate: bool = False, fps:
         if not (np.allclose(p.beta_b, p.beta_b[index]) and np.allclose(p.beta_f, p.beta_f[index])):
             raise ValueError("an animation needs one shape: all rows of params must share "
                              "beta_b and beta_f (glTF animates the skeleton only).")
-    if model.pose_correctives is not None:
-        warnings.warn("model.pose_correctives are not representable in glTF skinning; "
-                      "the export uses the skinned rest shape without them.", stacklevel=2)
+    rows = slice(None) if animate else slice(index, index + 1)
+    morphs = _morph_targets(model, p.theta[rows])
+    if model.pose_correctives is not None and morphs is None:
+        warnings.warn("model.pose_correctives is not a PoseSpaceDeformation, so it is not "
+                      "representable as glTF morph targets; the export skins the rest-pose "
+                      "shape and drops its pose dependence.", stacklevel=2)
     rest = Params(np.zeros_like(p.theta[index:index + 1]), np.zeros((1, 3)),
                   p.beta_b[index:index + 1], p.beta_f[index:index + 1])
     out = model(rest)
@@ -110,7 +137,6 @@ def export_gltf(path, model, params, index: int = 0, animate: bool = False, fps:
     rest_joints = out.joints.numpy()[0].astype(np.float64)
     faces = np.asarray(model.faces, np.int64)
     skin_joints, skin_weights = _skin_arrays(model)
-    rows = slice(None) if animate else slice(index, index + 1)
     rotations, translations = pose_transforms(model, p.theta[rows], p.translation[rows], rest_joints)
     pose = index if animate else 0
     quats = _quaternions(rotations)
@@ -146,9 +172,16 @@ def export_gltf(path, model, params, index: int = 0, animate: bool = False, fps:
 
     gltf.materials.append(g.Material(name="skin", doubleSided=False, pbrMetallicRoughness=g.PbrMetallicRoughness(
         baseColorFactor=list(SKIN_COLOR), metallicFactor=0.0, roughnessFactor=0.6)))
-    gltf.meshes.append(g.Mesh(name=name, primitives=[g.Primitive(
+    primitive = g.Primitive(
         attributes=g.Attributes(POSITION=position, NORMAL=normal, JOINTS_0=joints0, WEIGHTS_0=weights0),
-        indices=indices, material=0)]))
+        indices=indices, material=0)
+    gltf.meshes.append(g.Mesh(name=name, primitives=[primitive]))
+    if morphs is not None:
+        bases, morph_weights = morphs
+        primitive.targets = [g.Attributes(POSITION=add(b.astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER,
+                                                          minmax=True)) for b in bases]
+        gltf.meshes[0].weights = morph_weights[pose].tolist()
+        gltf.meshes[0].extras = {"targetNames": [f"psd_{k}" for k in range(len(bases))]}
     s = model.skeleton
     children = [[] for _ in range(s.n_joints)]
     for j, parent in enumerate(s.parents):
@@ -179,6 +212,12 @@ def export_gltf(path, model, params, index: int = 0, animate: bool = False, fps:
             interpolation="LINEAR"))
         animation.channels.append(g.AnimationChannel(
             sampler=len(animation.samplers) - 1, target=g.AnimationChannelTarget(node=root, path="translation")))
+        if morphs is not None:  # one scalar per target and keyframe, keyframe-major
+            animation.samplers.append(g.AnimationSampler(
+                input=times, output=add(morphs[1].astype(np.float32).ravel(), _FLOAT, "SCALAR"),
+                interpolation="LINEAR"))
+            animation.channels.append(g.AnimationChannel(
+                sampler=len(animation.samplers) - 1, target=g.AnimationChannelTarget(node=mesh_node, path="weights")))
         gltf.animations.append(animation)
     gltf.buffers.append(g.Buffer(byteLength=len(blob)))
     gltf.set_binary_blob(bytes(blob))
@@ -210,8 +249,10 @@ def _accessor(gltf, blob, index):
 def skin_gltf(path, frame: int | None = None) -> dict:
     """Read a skinned glTF file (pygltflib) and pose it with glTF's own skinning rule.
 
-    Returns ``vertices`` (V, 3) = sum_k w_k G_jk IBM_jk x_bind (G from the nodes' TRS, or
-    from keyframe ``frame`` of the first animation), ``bind_vertices`` (V, 3), ``faces``
+    Returns ``vertices`` (V, 3) = sum_k w_k G_jk IBM_jk (x_bind + sum_m h_m d_m) (G from the
+    nodes' TRS, morph weights h from the mesh's default ``weights``; both from keyframe
+    ``frame`` of the first animation when given), ``bind_vertices`` (V, 3) (without the
+    morph targets), ``morph_weights`` (M,) (h; empty without morph targets), ``faces``
     (F, 3), ``joint_names`` and ``joints`` (J, 3) world joint positions. A reader
     independent of ghum_dr's model code, for checking exports.
     """
@@ -228,6 +269,10 @@ def skin_gltf(path, frame: int | None = None) -> dict:
     faces = _accessor(gltf, blob, prim.indices).reshape(-1, 3).astype(np.int64)
     joints0 = _accessor(gltf, blob, prim.attributes.JOINTS_0).astype(np.int64)
     weights0 = _accessor(gltf, blob, prim.attributes.WEIGHTS_0).astype(np.float64)
+    targets = [_accessor(gltf, blob, t["POSITION"]).astype(np.float64)  # pygltflib reads targets as dicts
+               for t in prim.targets or []]
+    mesh_node = next(i for i, node in enumerate(gltf.nodes) if node.mesh == 0)
+    morph_weights = np.array(gltf.meshes[0].weights or [0.0] * len(targets), np.float64)
     skin = gltf.skins[0]
     ibm = _accessor(gltf, blob, skin.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1)
     n = len(gltf.nodes)
@@ -237,8 +282,11 @@ def skin_gltf(path, frame: int | None = None) -> dict:
         trs = [list(x) for x in trs]
         for channel in gltf.animations[0].channels:
             sampler = gltf.animations[0].samplers[channel.sampler]
-            values = _accessor(gltf, blob, sampler.output)[frame].astype(np.float64)
-            trs[channel.target.node][0 if channel.target.path == "translation" else 1] = values
+            values = _accessor(gltf, blob, sampler.output).astype(np.float64)
+            if channel.target.path == "weights" and channel.target.node == mesh_node:
+                morph_weights = values.reshape(-1, len(targets))[frame]
+            elif channel.target.path in ("translation", "rotation"):
+                trs[channel.target.node][0 if channel.target.path == "translation" else 1] = values[frame]
     local = np.tile(np.eye(4), (n, 1, 1))
     for i, (t, q) in enumerate(trs):
         local[i, :3, :3] = Rotation.from_quat(q).as_matrix()
@@ -253,7 +301,8 @@ def skin_gltf(path, frame: int | None = None) -> dict:
 
     skin_mats = np.stack([world_of(j) for j in skin.joints]) @ ibm       # (J, 4, 4)
     blended = np.einsum("vk,vkij->vij", weights0, skin_mats[joints0])    # (V, 4, 4)
-    vertices = np.einsum("vij,vj->vi", blended[:, :3, :3], bind) + blended[:, :3, 3]
-    return {"vertices": vertices, "bind_vertices": bind, "faces": faces,
+    morphed = bind + sum(h * d for h, d in zip(morph_weights, targets))  # glTF: morph, then skin
+    vertices = np.einsum("vij,vj->vi", blended[:, :3, :3], morphed) + blended[:, :3, 3]
+    return {"vertices": vertices, "bind_vertices": bind, "morph_weights": morph_weights, "faces": faces,
             "joint_names": [gltf.nodes[j].name for j in skin.joints],
             "joints": np.stack([world_of(j)[:3, 3] for j in skin.joints])}
