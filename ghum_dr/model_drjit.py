@@ -1010,9 +1010,11 @@ def _check_arrays(name: str, arrays: dict, skeleton: Skeleton) -> None:
 
 MODEL_NAMES = ("ghum", "ghuml")
 # Every loadable name -> its asset file stem in ghum_dr/assets/. "ghum"/"ghuml" are the
-# default models; "-artist" the untrained template (MakeHuman's rig and PCA spaces);
-# "-trained" the end-to-end learned model (ghum_dr.train; VAE shape/expression spaces,
-# PSD, learned skinning and joint regressor) and "-trained-pca" its linear variant.
+# default models, still the artist ones (docs/training.md, "Default model", says what
+# blocks the switch); "-artist" is the untrained template (MakeHuman's rig and PCA spaces),
+# which registration deforms and training starts from; "-trained" the end-to-end learned
+# model (ghum_dr.train; VAE shape/expression spaces, PSD, learned skinning and joint
+# regressor) and "-trained-pca" its linear variant.
 MODEL_FILES = {
     "ghum": "ghum", "ghuml": "ghuml", "ghum-artist": "ghum", "ghuml-artist": "ghuml",
     "ghum-trained": "trained_ghum", "ghuml-trained": "trained_ghuml",

@@ -45,8 +45,8 @@ def _compare(a, b, where=""):
         assert a == b, where
 
 
-def test_json_asset_equals_builder_output(ghum):
-    _compare(K.build_keypoints(ghum), K.keypoint_definitions(), "keypoints.json")
+def test_json_asset_equals_builder_output(ghum_artist):
+    _compare(K.build_keypoints(ghum_artist), K.keypoint_definitions(), "keypoints.json")
 
 
 def test_set_sizes_orders_and_kinds():
@@ -70,10 +70,10 @@ def test_set_sizes_orders_and_kinds():
 
 
 @pytest.mark.parametrize("name", ["coco17", "mediapipe_pose", "mediapipe_face"])
-def test_left_right_mirror_consistency(ghum, name):
+def test_left_right_mirror_consistency(ghum_artist, name):
     """Mirroring the rest body (x -> -x) maps every keypoint onto its counterpart."""
     s = K.keypoint_set(name)
-    p = K.keypoints_numpy(ghum, None, name)[0]
+    p = K.keypoints_numpy(ghum_artist, None, name)[0]
     assert len(set(s.mirror)) == len(s)  # a permutation
     np.testing.assert_allclose(p[s.mirror] * FLIP, p, atol=1e-3)
     for i, n in enumerate(s.names):  # the subject's left is +X
@@ -85,17 +85,17 @@ def test_left_right_mirror_consistency(ghum, name):
             assert abs(p[i, 0]) < 1e-3, n
 
 
-def test_hands_mirror_each_other(ghum):
-    left = K.keypoints_numpy(ghum, None, "mediapipe_hand_l")[0]
-    right = K.keypoints_numpy(ghum, None, "mediapipe_hand_r")[0]
+def test_hands_mirror_each_other(ghum_artist):
+    left = K.keypoints_numpy(ghum_artist, None, "mediapipe_hand_l")[0]
+    right = K.keypoints_numpy(ghum_artist, None, "mediapipe_hand_r")[0]
     np.testing.assert_allclose(right * FLIP, left, atol=1e-3)
     assert np.all(left[:, 0] > 0.3)
 
 
-def test_face_points_are_plausible(ghum):
+def test_face_points_are_plausible(ghum_artist):
     """Geometric sanity of the rule-based points on the mean face (metres)."""
     s = K.keypoint_set("mediapipe_face")
-    p = dict(zip(s.names, K.keypoints_numpy(ghum, None, "mediapipe_face")[0]))
+    p = dict(zip(s.names, K.keypoints_numpy(ghum_artist, None, "mediapipe_face")[0]))
     eye_w = p["left_eye_outer"][0] - p["left_eye_inner"][0]
     assert 0.015 < eye_w < 0.04
     assert p["left_eye_upper_lid"][1] > p["left_eye_lower_lid"][1]
@@ -105,63 +105,63 @@ def test_face_points_are_plausible(ghum):
     assert p["nose_bridge"][1] == pytest.approx(p["left_eye_inner"][1], abs=1e-6)
 
 
-def test_projected_coco_keypoints_land_on_the_silhouette(ghum):
+def test_projected_coco_keypoints_land_on_the_silhouette(ghum_artist):
     cam = look_at([0.0, 0.0, 4.5], [0.0, 0.0, 0.0], width=96, height=96, fov_y_deg=25.0)
-    sil = np.array(SilhouetteRenderer(cam, ghum.faces, ghum.rest_vertices, spp=16).render(seed=0))
-    uv = cam.project(K.keypoints_numpy(ghum, None, "coco17")[0])
+    sil = np.array(SilhouetteRenderer(cam, ghum_artist.faces, ghum_artist.rest_vertices, spp=16).render(seed=0))
+    uv = cam.project(K.keypoints_numpy(ghum_artist, None, "coco17")[0])
     assert np.all((uv > 0) & (uv < 96))
     u, v = np.floor(uv).astype(int).T
     assert np.all(sil[v, u] > 0.5), dict(zip(COCO, sil[v, u].round(2)))
 
 
-def test_model_keypoints_match_numpy_and_differentiate(ghum):
-    params = ghum.sample(batch=2, seed=3)
-    out = ghum(params)
+def test_model_keypoints_match_numpy_and_differentiate(ghum_artist):
+    params = ghum_artist.sample(batch=2, seed=3)
+    out = ghum_artist(params)
     for name in ("coco17", "mediapipe_hand_r"):
-        kp = K.model_keypoints(ghum, out, name)
+        kp = K.model_keypoints(ghum_artist, out, name)
         assert tuple(kp.shape) == (2, len(K.keypoint_set(name)), 3)
-        np.testing.assert_allclose(kp.numpy(), K.keypoints_numpy(ghum, out, name), atol=1e-6)
+        np.testing.assert_allclose(kp.numpy(), K.keypoints_numpy(ghum_artist, out, name), atol=1e-6)
     # joint keypoints are the output joints; surface ones lie on the posed surface
-    np.testing.assert_allclose(K.keypoints_numpy(ghum, out, "coco17")[:, 5],
-                               out.joints.numpy()[:, ghum.skeleton.index("shoulder_l")], atol=1e-7)
+    np.testing.assert_allclose(K.keypoints_numpy(ghum_artist, out, "coco17")[:, 5],
+                               out.joints.numpy()[:, ghum_artist.skeleton.index("shoulder_l")], atol=1e-7)
     # gradient of a linear function of the keypoints w.r.t. theta and beta_b: AD vs FD
     q = params.to_drjit(requires_grad=True)
     w = np.random.default_rng(0).normal(size=(2, 17, 3))
-    kp = K.model_keypoints(ghum, ghum(q), "coco17")
+    kp = K.model_keypoints(ghum_artist, ghum_artist(q), "coco17")
     dr.backward(dr.sum(kp.array * Float(w.ravel())))
     ad_theta, ad_beta = dr.grad(q.theta).numpy(), dr.grad(q.beta_b).numpy()
-    for field, i, ad in (("theta", ghum.skeleton.dof_index("elbow_l", "x"), ad_theta[0]),
-                         ("theta", ghum.skeleton.dof_index("head", "y"), ad_theta[0]),
+    for field, i, ad in (("theta", ghum_artist.skeleton.dof_index("elbow_l", "x"), ad_theta[0]),
+                         ("theta", ghum_artist.skeleton.dof_index("head", "y"), ad_theta[0]),
                          ("beta_b", 0, ad_beta[0])):
         h = 1e-3
         vals = []
         for sign in (1, -1):
             p = params.numpy()
             getattr(p, field)[0, i] += sign * h
-            vals.append((K.keypoints_numpy(ghum, ghum(p), "coco17") * w).sum())
+            vals.append((K.keypoints_numpy(ghum_artist, ghum_artist(p), "coco17") * w).sum())
         fd = (vals[0] - vals[1]) / (2 * h)
         assert ad[i] == pytest.approx(fd, rel=1e-2, abs=1e-4), (field, i)
 
 
-def test_other_topologies_map_by_closest_point(ghum):
+def test_other_topologies_map_by_closest_point(ghum_artist):
     """A model that is not GHUM gets its surface keypoints by closest point on its own rest
     surface: here GHUM's mesh with its triangles shuffled, so the answer is known."""
-    order = np.random.default_rng(0).permutation(len(ghum.faces))
-    other = types.SimpleNamespace(name="other", faces=ghum.faces[order], skeleton=ghum.skeleton,
-                                  rest_vertices=ghum.rest_vertices, n_vertices=ghum.n_vertices)
-    joints = ghum.rest_joints()
+    order = np.random.default_rng(0).permutation(len(ghum_artist.faces))
+    other = types.SimpleNamespace(name="other", faces=ghum_artist.faces[order], skeleton=ghum_artist.skeleton,
+                                  rest_vertices=ghum_artist.rest_vertices, n_vertices=ghum_artist.n_vertices)
+    joints = ghum_artist.rest_joints()
     for name in ("mediapipe_face", "coco17"):
-        mine = K.keypoints_numpy(other, (ghum.rest_vertices, joints), name)
-        ref = K.keypoints_numpy(ghum, None, name)
+        mine = K.keypoints_numpy(other, (ghum_artist.rest_vertices, joints), name)
+        ref = K.keypoints_numpy(ghum_artist, None, name)
         np.testing.assert_allclose(mine, ref, atol=1e-5)
 
 
-def test_ghuml_keypoints_close_to_ghum(ghuml, ghum):
+def test_ghuml_keypoints_close_to_ghum(ghuml_artist, ghum_artist):
     """GHUML (when built) lies on the GHUM surface: its keypoints are within a few mm
     (fingertips ~6 mm: the coarse mesh rounds them off)."""
     for name in ("coco17", "mediapipe_face", "mediapipe_hand_l"):
-        a = K.keypoints_numpy(ghuml, None, name)[0]
-        b = K.keypoints_numpy(ghum, None, name)[0]
+        a = K.keypoints_numpy(ghuml_artist, None, name)[0]
+        b = K.keypoints_numpy(ghum_artist, None, name)[0]
         s = K.keypoint_set(name)
         surface = np.asarray(s.kinds) == "surface"
         err = np.linalg.norm(a - b, axis=1)

@@ -29,11 +29,11 @@ def surface_scan(model, vertices, n, seed=0, noise=0.0):
     return Scan(points, normals)
 
 
-def test_articulation_matches_model_and_finite_differences(ghuml):
-    p, vertices = posed_truth(ghuml, pose_scale=0.3)
-    basis = ghuml.arrays["shape_basis"].reshape(ghuml.n_shape, -1, 3)
-    rest = ghuml.rest_vertices + np.tensordot(p.beta_b[0], basis, axes=1)
-    art = Articulation(ghuml)
+def test_articulation_matches_model_and_finite_differences(ghuml_artist):
+    p, vertices = posed_truth(ghuml_artist, pose_scale=0.3)
+    basis = ghuml_artist.arrays["shape_basis"].reshape(ghuml_artist.n_shape, -1, 3)
+    rest = ghuml_artist.rest_vertices + np.tensordot(p.beta_b[0], basis, axes=1)
+    art = Articulation(ghuml_artist)
     posed = art.pose(rest, p.theta[0], p.translation[0])
     assert np.abs(posed.vertices - vertices).max() < 1e-5
     J, Jj = art.jacobian(posed, rest), art.joint_jacobian(posed)
@@ -49,12 +49,12 @@ def test_articulation_matches_model_and_finite_differences(ghuml):
     np.testing.assert_allclose(np.einsum("vab,vb->va", M, rest) + o, posed.vertices, atol=1e-12)
 
 
-def test_closest_points_match_brute_force(ghuml, rng):
-    V = ghuml.rest_vertices
+def test_closest_points_match_brute_force(ghuml_artist, rng):
+    V = ghuml_artist.rest_vertices
     points = V[rng.choice(len(V), 400)] + rng.normal(scale=0.01, size=(400, 3))
-    hits = MeshIndex(ghuml.faces, len(V)).query(points, V)
-    tri, bary = closest_surface_points(points, V, ghuml.faces)
-    exact = np.linalg.norm(np.einsum("nk,nkd->nd", bary, V[ghuml.faces[tri]]) - points, axis=1)
+    hits = MeshIndex(ghuml_artist.faces, len(V)).query(points, V)
+    tri, bary = closest_surface_points(points, V, ghuml_artist.faces)
+    exact = np.linalg.norm(np.einsum("nk,nkd->nd", bary, V[ghuml_artist.faces[tri]]) - points, axis=1)
     assert np.abs(hits.distance - exact).max() < 1e-9
     np.testing.assert_allclose(np.linalg.norm(hits.normals, axis=1), 1.0)
 
@@ -90,14 +90,14 @@ def test_load_scan_errors(tmp_path):
         prepare_scan(load_scan(tmp_path / "corrupt.ply"))
 
 
-def test_metrics_zero_for_exact_registration(ghuml):
-    _, vertices = posed_truth(ghuml)
-    scan = surface_scan(ghuml, vertices, 3000)
-    m = registration_metrics(ghuml, vertices, scan.points, vertices)
+def test_metrics_zero_for_exact_registration(ghuml_artist):
+    _, vertices = posed_truth(ghuml_artist)
+    scan = surface_scan(ghuml_artist, vertices, 3000)
+    m = registration_metrics(ghuml_artist, vertices, scan.points, vertices)
     for region in ("all", "body", "head", "hands"):
         assert m[region]["icp_mm"] < 1e-6 and m[region]["vertex_mm"] == 0.0
         assert m[region]["chamfer_mm"] < 15  # vertex -> sample distances of a 3k-point scan
-    shifted = registration_metrics(ghuml, vertices + [0, 0, 0.002], scan.points, vertices)
+    shifted = registration_metrics(ghuml_artist, vertices + [0, 0, 0.002], scan.points, vertices)
     assert shifted["all"]["vertex_mm"] == pytest.approx(2.0)
     assert 0.5 < shifted["all"]["icp_mm"] < 2.0
 
@@ -108,31 +108,31 @@ def test_not_a_person_check():
         check_person({"all": {"chamfer_mm": 80.0}, "outlier_fraction": 0.5}, "x")
 
 
-def test_landmarks_json(ghuml, tmp_path):
-    name = sorted(ghuml.landmarks)[0]
+def test_landmarks_json(ghuml_artist, tmp_path):
+    name = sorted(ghuml_artist.landmarks)[0]
     path = tmp_path / "l.json"
     path.write_text(json.dumps({"joints": {"wrist_l": [0, 1, 0]}, "surface": {name: [0, 1.5, 0.1]}}))
-    lm = load_landmarks(path, ghuml)
-    assert len(lm) == 2 and lm.joints[0][0] == ghuml.skeleton.index("wrist_l")
+    lm = load_landmarks(path, ghuml_artist)
+    assert len(lm) == 2 and lm.joints[0][0] == ghuml_artist.skeleton.index("wrist_l")
     path.write_text(json.dumps({"surface": {"nose_tip_typo": [0, 0, 0]}}))
     with pytest.raises(ScanError, match="unknown surface landmark"):
-        load_landmarks(path, ghuml)
+        load_landmarks(path, ghuml_artist)
 
 
 @pytest.mark.slow
-def test_registration_recovers_synthetic_scan(ghuml, tmp_path):
+def test_registration_recovers_synthetic_scan(ghuml_artist, tmp_path):
     """Posed, reshaped GHUML body with a free-form bump outside the shape space, scanned as
     random surface samples with 0.5 mm noise: registration recovers the vertices."""
-    p, vertices = posed_truth(ghuml, pose_scale=0.1)
-    belly = np.flatnonzero(np.array(ghuml.part_names)[ghuml.part_labels] == "abdomen")
+    p, vertices = posed_truth(ghuml_artist, pose_scale=0.1)
+    belly = np.flatnonzero(np.array(ghuml_artist.part_names)[ghuml_artist.part_labels] == "abdomen")
     centre = vertices[belly[np.argmax(vertices[belly, 2])]]
     bump = np.exp(-((vertices - centre) ** 2).sum(1) / 0.05 ** 2)
-    normals = trimesh.Trimesh(vertices, ghuml.faces, process=False).vertex_normals
+    normals = trimesh.Trimesh(vertices, ghuml_artist.faces, process=False).vertex_normals
     truth = vertices + 0.01 * bump[:, None] * normals          # 1 cm bump on the belly
-    scan = surface_scan(ghuml, truth, 12000, noise=0.0005)
+    scan = surface_scan(ghuml_artist, truth, 12000, noise=0.0005)
     config = RegisterConfig(sample_points=5000, param_iterations=10, acap_rounds=3)
-    reg = register_scan(scan, ghuml, config=config)
-    m = save_registration(tmp_path / "reg", reg, ghuml, scan.points, truth)
+    reg = register_scan(scan, ghuml_artist, config=config)
+    m = save_registration(tmp_path / "reg", reg, ghuml_artist, scan.points, truth)
     assert m["body"]["vertex_mm"] < 4.0, m
     assert m["all"]["icp_mm"] < 1.0, m
     bumped = bump > 0.5
@@ -141,8 +141,8 @@ def test_registration_recovers_synthetic_scan(ghuml, tmp_path):
     for f in ("registration.npz", "metrics.json", "heatmap.png", "registered.ply"):
         assert (tmp_path / "reg" / f).is_file()
     saved = np.load(tmp_path / "reg" / "registration.npz")
-    assert saved["vertices"].shape == (ghuml.n_vertices, 3) and saved["theta"].shape == (121,)
-    assert str(saved["model"]) == "ghuml" and saved["rest_vertices"].shape == (ghuml.n_vertices, 3)
+    assert saved["vertices"].shape == (ghuml_artist.n_vertices, 3) and saved["theta"].shape == (121,)
+    assert str(saved["model"]) == "ghuml" and saved["rest_vertices"].shape == (ghuml_artist.n_vertices, 3)
 
 
 def test_spiral_cameras_and_colourless_scan():
@@ -159,3 +159,8 @@ def test_spiral_cameras_and_colourless_scan():
     assert (np.diff(heights) > 0).all()                            # the spiral climbs
     with pytest.raises(NoLandmarksError, match="no colours"):
         scan_mesh(Scan(np.zeros((200, 3))))
+
+
+def test_registration_refuses_a_model_with_learned_layers(ghum_trained):
+    with pytest.raises(ValueError, match="ghum-artist"):
+        register_scan(None, ghum_trained)

@@ -31,25 +31,25 @@ def test_solve_spd_matches_a_direct_solve(rng):
 
 
 @pytest.mark.slow
-def test_hand_closeup_without_landmarks(ghuml):
+def test_hand_closeup_without_landmarks(ghuml_artist):
     """A fisted left hand, turned arbitrarily, scanned alone (no landmarks: MediaPipe finds
     no hand in renders of a lone fist): the principal-axes / hand-pose starts register it."""
     from ghum_dr.world.poses import gesture_pose
 
-    theta = gesture_pose("fist", "l", skeleton=ghuml.skeleton)
+    theta = gesture_pose("fist", "l", skeleton=ghuml_artist.skeleton)
     theta[:3] = [0.8, -1.2, 0.4]
-    p = ghuml.sample(seed=2, pose_scale=0.0)
-    p.theta[0] = np.clip(theta, *ghuml.joint_limits)
+    p = ghuml_artist.sample(seed=2, pose_scale=0.0)
+    p.theta[0] = np.clip(theta, *ghuml_artist.joint_limits)
     p.translation[0] = [0.1, 1.1, 0.0]
     p.beta_f[:] = 0
-    truth = ghuml(p).vertices.numpy()[0].astype(np.float64)
-    mesh = trimesh.Trimesh(truth, ghuml.faces, process=False)
+    truth = ghuml_artist(p).vertices.numpy()[0].astype(np.float64)
+    mesh = trimesh.Trimesh(truth, ghuml_artist.faces, process=False)
     points, face = trimesh.sample.sample_surface(mesh, 60000, seed=0)
-    keep = ghuml.hand_l_mask[ghuml.faces[face]].all(1)               # the hand only, a cropped scan
+    keep = ghuml_artist.hand_l_mask[ghuml_artist.faces[face]].all(1)               # the hand only, a cropped scan
     scan = Scan(points[keep], mesh.face_normals[face[keep]])
     config = RegisterConfig(sample_points=4000, param_iterations=8, acap_rounds=2, init_iterations=3)
     with pytest.warns(UserWarning, match="principal axes"):
-        reg = register_scan(scan, ghuml, kind="hand_l", config=config)
+        reg = register_scan(scan, ghuml_artist, kind="hand_l", config=config)
     assert reg.report["init"] == "principal axes (no landmarks)"
-    error = np.linalg.norm(reg.vertices - truth, axis=1)[ghuml.hand_l_mask]
+    error = np.linalg.norm(reg.vertices - truth, axis=1)[ghuml_artist.hand_l_mask]
     assert error.mean() < 4e-3, error.mean()

@@ -17,8 +17,8 @@ from ghum_dr.register.rest_skeleton import MIRROR, AugmentedLagrangian, RestSkel
 
 
 @pytest.fixture(scope="module")
-def skeleton(ghuml):
-    return RestSkeleton.of(ghuml)
+def skeleton(ghuml_artist):
+    return RestSkeleton.of(ghuml_artist)
 
 
 def template(model):
@@ -26,8 +26,8 @@ def template(model):
 
 
 # -- eq. 8 -------------------------------------------------------------------------------
-def test_bone_directions_zero_for_the_template_and_a_stretch_positive_for_a_turned_arm(ghuml, skeleton):
-    x = template(ghuml)
+def test_bone_directions_zero_for_the_template_and_a_stretch_positive_for_a_turned_arm(ghuml_artist, skeleton):
+    x = template(ghuml_artist)
     assert skeleton.bone_energy(x) < 1e-16
     root = skeleton.template_joints[0]
     # scaling about the root keeps every bone's direction (only lengths change)
@@ -35,9 +35,9 @@ def test_bone_directions_zero_for_the_template_and_a_stretch_positive_for_a_turn
     # turning the left arm about the shoulder changes its bones' directions
     from scipy.spatial.transform import Rotation
 
-    s = ghuml.skeleton
+    s = ghuml_artist.skeleton
     shoulder = s.index("shoulder_l")
-    art = Articulation(ghuml)
+    art = Articulation(ghuml_artist)
     # skin weight of each vertex on the shoulder's subtree (the arm moves with it)
     weights = np.einsum("vk,vk->v", art.skin_weights, art.subtree[shoulder][art.skin_joints])
     pivot = skeleton.template_joints[shoulder]
@@ -45,8 +45,8 @@ def test_bone_directions_zero_for_the_template_and_a_stretch_positive_for_a_turn
     assert skeleton.bone_energy(turned) > 1e-5
 
 
-def test_bone_gradient_matches_finite_differences(ghuml, skeleton, rng):
-    x = template(ghuml) + 0.01 * rng.standard_normal((ghuml.n_vertices, 3))
+def test_bone_gradient_matches_finite_differences(ghuml_artist, skeleton, rng):
+    x = template(ghuml_artist) + 0.01 * rng.standard_normal((ghuml_artist.n_vertices, 3))
     g = skeleton.bone_gradient(x)
     eps = 1e-6
     for _ in range(5):
@@ -62,13 +62,13 @@ def test_bone_gradient_matches_finite_differences(ghuml, skeleton, rng):
 
 
 # -- hard constraints --------------------------------------------------------------------
-def test_constraints_from_the_skeleton_mirror_table(ghuml, skeleton):
-    s = ghuml.skeleton
+def test_constraints_from_the_skeleton_mirror_table(ghuml_artist, skeleton):
+    s = ghuml_artist.skeleton
     mirror = s.mirror
     pairs = int(np.sum(np.arange(s.n_joints) < mirror))
     midline = int(np.sum(np.arange(1, s.n_joints) == mirror[1:]))
-    assert skeleton.constraint_matrix.shape == (3 + 3 * pairs + midline, 3 * ghuml.n_vertices)
-    x = template(ghuml)
+    assert skeleton.constraint_matrix.shape == (3 + 3 * pairs + midline, 3 * ghuml_artist.n_vertices)
+    x = template(ghuml_artist)
     assert np.abs(skeleton.constraint_residuals(x)).max() < 1e-12          # the template is symmetric, rooted
     h = skeleton.constraint_residuals(x + [0.01, 0.02, 0.0])
     assert np.allclose(h[:3], [0.01, 0.02, 0.0]) and np.abs(h[3:]).max() > 0    # shift: root and midline x
@@ -114,21 +114,21 @@ def posed_scan(model, rest, theta, translation, mask, n, noise, seed):
     return Scan(points, normals), v
 
 
-def test_data_block_is_the_posed_icp_residual_and_fused_gradient_matches_fd(ghuml, skeleton, rng):
-    x0 = template(ghuml)
-    theta = np.zeros(ghuml.skeleton.n_dofs)
-    theta[ghuml.skeleton.dof_index("elbow_l", "x")] = -0.4
-    scan, _ = posed_scan(ghuml, x0 + 0.003, theta, np.array([0, 0.9, 0]), np.ones(ghuml.n_vertices, bool), 800, 0, 0)
-    prob = _Problem(ghuml, scan, "body", None, RegisterConfig())
+def test_data_block_is_the_posed_icp_residual_and_fused_gradient_matches_fd(ghuml_artist, skeleton, rng):
+    x0 = template(ghuml_artist)
+    theta = np.zeros(ghuml_artist.skeleton.n_dofs)
+    theta[ghuml_artist.skeleton.dof_index("elbow_l", "x")] = -0.4
+    scan, _ = posed_scan(ghuml_artist, x0 + 0.003, theta, np.array([0, 0.9, 0]), np.ones(ghuml_artist.n_vertices, bool), 800, 0, 0)
+    prob = _Problem(ghuml_artist, scan, "body", None, RegisterConfig())
     posed = prob.art.pose(x0, theta, np.array([0, 0.9, 0]))
     rows = prob.icp_rows(posed, np.arange(len(scan.points)), 0.05, True)
     J, k, W = data_block(prob, posed, rows, 1.0)
     assert np.allclose(J @ x0.ravel() + k, prob.icp_residuals(posed.vertices, rows), atol=1e-12)
-    acap = ACAP(x0, mesh_edges(ghuml.quads), weights=(1e-4, 1.0, 1e-4))
+    acap = ACAP(x0, mesh_edges(ghuml_artist.quads), weights=(1e-4, 1.0, 1e-4))
     al = AugmentedLagrangian(skeleton.constraint_matrix, skeleton.constraint_target, penalty=3.0)
     al.multipliers = rng.standard_normal(len(al.multipliers)) * 1e-3
     system = ShapeSystem(acap, skeleton, [(J, k, W)], stiffness=0.05, bone_weight=0.1, constraints=al)
-    z = ACAP.identity(x0) + 1e-3 * rng.standard_normal(12 * ghuml.n_vertices)
+    z = ACAP.identity(x0) + 1e-3 * rng.standard_normal(12 * ghuml_artist.n_vertices)
     g = system.gradient(z)
     eps = 1e-6
     for _ in range(4):
@@ -137,23 +137,23 @@ def test_data_block_is_the_posed_icp_residual_and_fused_gradient_matches_fd(ghum
         assert np.isclose(fd, g @ d, rtol=1e-5), (fd, g @ d)
 
 
-def test_bad_input(ghuml):
+def test_bad_input(ghuml_artist):
     scan = Scan(np.zeros((10, 3)), np.tile([0, 0, 1.0], (10, 1)))
     with pytest.raises(FusionError, match="needs a neutral body scan"):
-        fuse_rest_shape([SubjectScan(scan, "head")], ghuml)
+        fuse_rest_shape([SubjectScan(scan, "head")], ghuml_artist)
     with pytest.raises(FusionError, match="unknown kind"):
-        fuse_rest_shape([SubjectScan(scan, "foot")], ghuml)
+        fuse_rest_shape([SubjectScan(scan, "foot")], ghuml_artist)
     with pytest.raises(FusionError, match="SubjectScan"):
-        fuse_rest_shape([scan], ghuml)
+        fuse_rest_shape([scan], ghuml_artist)
 
 
 # -- recovery on a synthetic subject -------------------------------------------------------
 @pytest.fixture(scope="module")
-def subject(ghuml):
+def subject(ghuml_artist):
     """A GHUML subject with free-form detail (outside the shape space) on head and hands,
     symmetric; a sparse noisy neutral body scan, dense head and hand close-ups, each with its
     own translation (and the head turned)."""
-    m, rng = ghuml, np.random.default_rng(0)
+    m, rng = ghuml_artist, np.random.default_rng(0)
     basis = np.asarray(m.arrays["shape_basis"], float).reshape(m.n_shape, -1, 3)
     rest = template(m) + np.tensordot(rng.normal(size=m.n_shape) * np.asarray(m.arrays["shape_std"]) * 0.8,
                                       basis, axes=1)
@@ -189,7 +189,7 @@ def rest_error_mm(x, truth, mask):
 
 
 @pytest.mark.slow
-def test_fusion_recovers_head_and_hand_detail_and_meets_the_constraints(ghuml, subject, skeleton, tmp_path):
+def test_fusion_recovers_head_and_hand_detail_and_meets_the_constraints(ghuml_artist, subject, skeleton, tmp_path):
     rest, masks, fused = subject["rest"], subject["masks"], subject["fused"]
     err = {k: (rest_error_mm(subject["alone"].rest_vertices, rest, masks[k]), rest_error_mm(fused.vertices, rest, masks[k]))
            for k in ("head", "hands", "body")}
@@ -209,10 +209,10 @@ def test_fusion_recovers_head_and_hand_detail_and_meets_the_constraints(ghuml, s
 
 
 @pytest.mark.slow
-def test_posed_registration_with_rest_prior_beats_without(ghuml, subject):
+def test_posed_registration_with_rest_prior_beats_without(ghuml_artist, subject):
     """A partial posed scan (front-facing surface only, as from one side): the pull to the
     fused rest shape keeps the unseen back, head and hands those of the subject."""
-    m, rest, masks = ghuml, subject["rest"], subject["masks"]
+    m, rest, masks = ghuml_artist, subject["rest"], subject["masks"]
     rng = np.random.default_rng(7)
     s = m.skeleton
     theta = np.zeros(s.n_dofs)
@@ -249,7 +249,7 @@ def test_cli_subject_fusion_flags():
 
 
 @pytest.mark.slow
-def test_register_subject_plumbing_and_resume(ghuml, subject, tmp_path, monkeypatch):
+def test_register_subject_plumbing_and_resume(ghuml_artist, subject, tmp_path, monkeypatch):
     """register_subject on a stand-in world: the neutral body and the close-ups of the chosen
     pose kinds go to the fusion, the other scan is registered with the rest prior and saved;
     a second call reuses both (fusion stubbed with the fixture's result to keep this fast)."""
@@ -265,8 +265,8 @@ def test_register_subject_plumbing_and_resume(ghuml, subject, tmp_path, monkeypa
             return self._scan
 
         def load_truth(self):
-            return type("Truth", (), {"ghuml_vertices": Articulation(ghuml).pose(
-                subject["rest"], np.zeros(ghuml.skeleton.n_dofs), np.array([0.02, 0.9, -0.03])).vertices})()
+            return type("Truth", (), {"ghuml_vertices": Articulation(ghuml_artist).pose(
+                subject["rest"], np.zeros(ghuml_artist.skeleton.n_dofs), np.array([0.02, 0.9, -0.03])).vertices})()
 
     world = type("World", (), {"items": [Item("s0_body", "body", "neutral", body_scan),
                                          Item("s0_head", "head", "neutral", subject["scans"][1].scan),
@@ -277,11 +277,11 @@ def test_register_subject_plumbing_and_resume(ghuml, subject, tmp_path, monkeypa
         [(s.name, s.kind) for s in scans]) or subject["fused"])
     monkeypatch.setattr(fusion, "register_posed", lambda scan, model, rest, kind, landmarks, config: register_posed(
         scan, model, rest, kind=kind, landmarks=landmarks, config=dataclasses.replace(config, register=subject["config"].register)))
-    first = fusion.register_subject(world, 0, ghuml, closeup_pose_kinds=("neutral", "gesture"), out=tmp_path)
+    first = fusion.register_subject(world, 0, ghuml_artist, closeup_pose_kinds=("neutral", "gesture"), out=tmp_path)
     assert fused_from == [[("s0_body", "body"), ("s0_head", "head"), ("s0_hand", "hand_l")]]
     assert set(first["registrations"]) == {"s0_again"}
     assert (tmp_path / "s000_rest_shape.npz").is_file() and (tmp_path / "s0_again" / "metrics.json").is_file()
-    again = fusion.register_subject(world, 0, ghuml, closeup_pose_kinds=("neutral", "gesture"), out=tmp_path)
+    again = fusion.register_subject(world, 0, ghuml_artist, closeup_pose_kinds=("neutral", "gesture"), out=tmp_path)
     assert len(fused_from) == 1 and all(r is None for r in again["registrations"].values())
     with pytest.raises(FusionError, match="no items"):
-        fusion.register_subject(world, 5, ghuml)
+        fusion.register_subject(world, 5, ghuml_artist)

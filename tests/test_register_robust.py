@@ -22,16 +22,16 @@ def crouched_truth(model):
     return theta, np.array([0.0, 0.45, 0.0])
 
 
-def test_landmark_pose_recovers_a_crouch_despite_outliers(ghuml, rng):
+def test_landmark_pose_recovers_a_crouch_despite_outliers(ghuml_artist, rng):
     """Joint landmarks of a crouched body (+ 2 cm noise and two 40 cm mis-detections):
     the landmark-only pose start puts the joints within a few cm from the straight rest
     pose, and the outliers are then the landmarks dropped."""
-    theta, translation = crouched_truth(ghuml)
-    rest = np.asarray(ghuml.rest_vertices, np.float64)
+    theta, translation = crouched_truth(ghuml_artist)
+    rest = np.asarray(ghuml_artist.rest_vertices, np.float64)
     scan = Scan(rest[::5] + [0, 1, 0], np.tile([0, 0, 1.0], (len(rest[::5]), 1)))
-    prob = _Problem(ghuml, prepare_scan(scan)[0], "body", None, RegisterConfig())
+    prob = _Problem(ghuml_artist, prepare_scan(scan)[0], "body", None, RegisterConfig())
     truth = prob.art.pose(rest, theta, translation)
-    used = [ghuml.skeleton.index(n) for n in ("hip_l", "hip_r", "knee_l", "knee_r", "ankle_l", "ankle_r",
+    used = [ghuml_artist.skeleton.index(n) for n in ("hip_l", "hip_r", "knee_l", "knee_r", "ankle_l", "ankle_r",
                                                 "shoulder_l", "shoulder_r", "elbow_l", "elbow_r", "wrist_l",
                                                 "wrist_r", "head", "neck_lower", "toes_l", "toes_r")]
     targets = truth.joints[used] + rng.normal(scale=0.02, size=(len(used), 3))
@@ -53,14 +53,14 @@ def test_landmark_pose_recovers_a_crouch_despite_outliers(ghuml, rng):
 
 
 @pytest.mark.parametrize("unit", [1.0, 0.048, 0.01])
-def test_head_units_from_the_neck(ghuml, unit):
+def test_head_units_from_the_neck(ghuml_artist, unit):
     """A head-and-shoulders crop of a sampled (not mean) body, in metres, in an odd unit
     (the Lee Perry-Smith scan's ~4.8 cm) and in cm: the neck gives the scale within 15 %,
     where the bounding box would call the 4.8 cm bust decimetres."""
     import trimesh
 
-    p = ghuml.sample(seed=3, pose_scale=0.0)
-    mesh = trimesh.Trimesh(ghuml(p).vertices.numpy()[0].astype(np.float64), ghuml.faces, process=False)
+    p = ghuml_artist.sample(seed=3, pose_scale=0.0)
+    mesh = trimesh.Trimesh(ghuml_artist(p).vertices.numpy()[0].astype(np.float64), ghuml_artist.faces, process=False)
     v = trimesh.sample.sample_surface(mesh, 60000, seed=0)[0]       # dense, like a scan
     bust = v[v[:, 1] > v[:, 1].max() - 0.36]
     bust = bust[np.abs(bust[:, 0]) < 0.22]               # crop the arms like a bust

@@ -7,19 +7,20 @@ import trimesh
 import ghum_dr
 
 
-def test_ghum_counts(ghum):
-    assert ghum.n_vertices == 13524  # hm08 body 13,380 + two 72-vertex eyeballs
-    assert len(ghum.quads) == 13518 and (ghum.quads >= 0).all()  # all quads
-    assert ghum.n_shape == 16 and ghum.n_expression == 20
+def test_ghum_counts(ghum_artist):
+    assert ghum_artist.n_vertices == 13524  # hm08 body 13,380 + two 72-vertex eyeballs
+    assert len(ghum_artist.quads) == 13518 and (ghum_artist.quads >= 0).all()  # all quads
+    assert ghum_artist.n_shape == 16 and ghum_artist.n_expression == 20
 
 
-def test_ghuml_counts(ghuml):
-    assert 3000 <= ghuml.n_vertices <= 3400
-    quads = (ghuml.quads[:, 3] >= 0).mean()
+def test_ghuml_counts(ghuml_artist):
+    assert 3000 <= ghuml_artist.n_vertices <= 3400
+    quads = (ghuml_artist.quads[:, 3] >= 0).mean()
     assert quads > 0.85
 
 
-def test_left_right_symmetric(model):
+def test_left_right_symmetric(artist_model):
+    model = artist_model  # the trained mean body is not exactly symmetric
     v, mirror = model.rest_vertices, model.mirror
     assert (mirror[mirror] == np.arange(len(v))).all()
     assert np.abs(v[mirror] * [-1, 1, 1] - v).max() < 1e-6
@@ -41,8 +42,8 @@ def test_rest_frames_orthonormal(model):
     assert np.allclose(np.linalg.det(f), 1, atol=1e-5)
 
 
-def test_regressor_is_affine_and_sparse(model):
-    a = model.arrays
+def test_regressor_is_affine_and_sparse(artist_model):
+    a = artist_model.arrays
     sums = np.bincount(a["regressor_rows"], weights=a["regressor_values"], minlength=63)
     assert np.allclose(sums, 1, atol=1e-5)  # translation-equivariant joint centres
     assert len(a["regressor_values"]) < 60 * 63
@@ -105,12 +106,12 @@ def test_builder_reproduces_shipped_assets(tmp_path):
     """Rebuild from the MakeHuman files and compare with the package data."""
     from ghum_dr.template import build
 
-    models = ("ghum", "ghuml") if ghum_dr.model_drjit.asset_path("ghuml").is_file() else ("ghum",)
+    models = ("ghum", "ghuml") if ghum_dr.model_drjit.asset_path("ghuml-artist").is_file() else ("ghum",)
     build.build_all(tmp_path, models)
     shipped_keypoints = ghum_dr.model_drjit.asset_path("ghum").parent / "keypoints.json"
     assert (tmp_path / "keypoints.json").read_text() == shipped_keypoints.read_text()
     for name in models:
-        shipped = np.load(ghum_dr.model_drjit.asset_path(name))
+        shipped = np.load(ghum_dr.model_drjit.asset_path(f"{name}-artist"))
         rebuilt = np.load(tmp_path / f"{name}.npz")
         assert sorted(shipped.files) == sorted(rebuilt.files)
         for key in shipped.files:

@@ -62,7 +62,7 @@ def build_pose_dataset(bvh_paths, out_dir, model=None, config=None, dedupe_deg: 
     from ghum_dr.prior.bvh import read_bvh
     from ghum_dr.prior.retarget import RetargetConfig, retarget
 
-    model = model or ghum_dr.load("ghum")
+    model = model or ghum_dr.load("ghum-artist")  # the skeleton the shipped pose set was retargeted on
     config = config or RetargetConfig()
     out = Path(out_dir)
     (out / "clips").mkdir(parents=True, exist_ok=True)

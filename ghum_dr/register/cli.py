@@ -72,7 +72,7 @@ def run_register_command(args) -> int:
     if not args.scans and args.world is None:
         print("ghum-dr register: give SCAN files or --world DIR.", file=sys.stderr)
         return 2
-    model = ghum_dr.load(args.model)
+    model = ghum_dr.load(f"{args.model}-artist")  # registration deforms the artist template
     try:
         if args.world is not None and args.subject_fusion:
             from ghum_dr.register.fusion import run_fusion_command

@@ -405,6 +405,17 @@ def solve_spd(H: sp.spmatrix, b: np.ndarray, rtol: float = 1e-4, maxiter: int = 
     return x
 
 
+def _check_template(model) -> None:
+    """Registration deforms a linear template with plain LBS (the artist model, as in the
+    paper); a trained model's VAE decoders and pose-space deformation have no place in it."""
+    learned = [name for name in ("shape_decoder", "expression_decoder", "pose_correctives")
+               if getattr(model, name, None) is not None]
+    if learned:
+        base = model.name.split("-")[0]
+        raise ValueError(f"register_scan deforms the artist template, but model {model.name!r} has "
+                         f"learned layers ({', '.join(learned)}); pass ghum_dr.load({base + '-artist'!r}).")
+
+
 def _edge_length(vertices, edges) -> float:
     return float(np.mean(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)))
 
@@ -422,6 +433,7 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     "theta", "translation", "beta_b" to skip the yaw search. Returns a :class:`Registration`.
     """
     config = config or RegisterConfig()
+    _check_template(model)
     start = time.perf_counter()
     scan, scan_report = prepare_scan(scan, kind=kind, units=units)
     prob = _Problem(model, scan, kind, landmarks, config)
@@ -510,7 +522,7 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     timings["acap_s"] = time.perf_counter() - t0
     posed = prob.art.pose(rest, theta, translation)
     timings["total_s"] = time.perf_counter() - start
-    return Registration(posed.vertices, rest.copy(), theta, translation, beta, A.copy(), model.name, history,
+    return Registration(posed.vertices, rest.copy(), theta, translation, beta, A.copy(), model.name.split("-")[0], history,
                         {"timings": timings, "scan": scan_report, "kind": kind,
                          "n_landmarks": len(prob.landmarks), "n_landmarks_dropped": n_dropped,
                          "init": init_kind})

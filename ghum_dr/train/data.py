@@ -196,7 +196,7 @@ def _rest_in(model, truth) -> np.ndarray:
     if "correspondence_triangle" not in a:
         raise DataError("GHUML asset lacks its GHUM correspondence; rebuild the assets.")
     from ghum_dr.model_drjit import load
-    triangles = load("ghum").faces
+    triangles = load("ghum-artist").faces
     corners = triangles[a["correspondence_triangle"]]
     return np.einsum("vk,vkc->vc", a["correspondence_barycentric"], rest[corners])
 

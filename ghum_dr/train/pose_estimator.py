@@ -43,27 +43,37 @@ def per_item_errors(model, params: Params, targets: np.ndarray, masks: np.ndarra
 
 def estimate_poses(model, targets: np.ndarray, masks: np.ndarray, init: Params,
                    free=("theta", "translation"), iterations: int = 60,
-                   global_iterations: int = 15, beta_bound: float = 5.0) -> PoseFit:
+                   global_iterations: int = 15, beta_bound: float = 5.0,
+                   theta_free: np.ndarray | None = None, loss_scale: float = 1e3) -> PoseFit:
     """Fit ``free`` fields of ``init`` (numpy Params, B rows) to ``targets`` (B, V, 3).
 
     A first L-BFGS-B run moves only the root (rotation and translation), a second all of
-    ``free``. Returns the fitted numpy Params and per-item errors.
+    ``free``. theta_free: indices of the theta DOFs that may move (default all); the others
+    stay at ``init`` (bounds pinned to their value). loss_scale multiplies the squared
+    error (m^2): L-BFGS-B stops on an absolute gradient tolerance, so sub-millimetre fits
+    need a larger scale (1e6: mm^2). Returns the fitted numpy Params and
+    per-item errors.
     """
     targets = np.asarray(targets, np.float64)
     target = _aligned_float(targets.ravel())
     weights = item_weights(masks)
     params = init.numpy()
     lower, upper = model.joint_limits
+    if theta_free is not None:  # pinned DOFs: per-item bounds equal to the initial value
+        pinned = np.setdiff1d(np.arange(len(lower)), np.asarray(theta_free, int))
+        lower, upper = np.tile(lower, (params.batch_size, 1)), np.tile(upper, (params.batch_size, 1))
+        lower[:, pinned] = upper[:, pinned] = params.theta[:, pinned]
     root = np.flatnonzero(model.skeleton.dof_joint == 0)
     total = 0
     stages = [("translation", "theta_root"), tuple(free)] if global_iterations else [tuple(free)]
     for stage, its in zip(stages, [global_iterations, iterations][-len(stages):]):
-        params, n = _run(model, params, target, weights, stage, its, lower, upper, root, beta_bound)
+        params, n = _run(model, params, target, weights, stage, its, lower, upper, root, beta_bound, loss_scale)
         total += n
     return PoseFit(params, per_item_errors(model, params, targets, masks), total)
 
 
-def _run(model, params: Params, target, weights, free, iterations, lower, upper, root, beta_bound):
+def _run(model, params: Params, target, weights, free, iterations, lower, upper, root, beta_bound,
+         loss_scale=1e3):
     batch = params.batch_size
     blocks = []  # (field, column index or None) packed in order
     for f in free:
@@ -93,7 +103,7 @@ def _run(model, params: Params, target, weights, free, iterations, lower, upper,
             dr.enable_grad(fields[f])
         out = model(Params(*(fields[f] for f in FIELDS)))
         d = out.vertices.array - target
-        loss = dr.sum(_vertex_norms(d) * weights) if ROBUST else 1e3 * dr.sum(_squared(d) * weights)
+        loss = dr.sum(_vertex_norms(d) * weights) if ROBUST else loss_scale * dr.sum(_squared(d) * weights)
         dr.backward(loss)
         grads = []
         for (f, cols), shape in zip(blocks, shapes):
@@ -106,8 +116,9 @@ def _run(model, params: Params, target, weights, free, iterations, lower, upper,
         value = getattr(params, f) if cols is None else getattr(params, f)[:, cols]
         x0.append(np.asarray(value, np.float64).ravel())
         if f == "theta":
-            lo, hi = (lower, upper) if cols is None else (lower[cols], upper[cols])
-            bounds += list(zip(np.tile(lo, batch), np.tile(hi, batch)))
+            lo, hi = (lower, upper) if cols is None else (lower[..., cols], upper[..., cols])
+            lo, hi = (np.broadcast_to(b, (batch, np.shape(b)[-1])).ravel() for b in (lo, hi))
+            bounds += list(zip(lo, hi))
         elif f.startswith("beta"):
             bounds += [(-beta_bound, beta_bound)] * int(np.prod(shape))
         else:

@@ -30,7 +30,7 @@ def to_model_topology(model, ghum_meshes: np.ndarray) -> np.ndarray:
 @functools.lru_cache(maxsize=1)
 def _ghum_triangles() -> np.ndarray:
     from ghum_dr.model_drjit import load
-    return load("ghum").faces
+    return load("ghum-artist").faces
 
 
 def body_shapes(model, n: int, seed: int, mirror: bool = True) -> np.ndarray:
