@@ -40,6 +40,7 @@ import numpy as np
 
 from ghum_dr import backend  # noqa: F401  (libLLVM + variant before drjit)
 import drjit as dr  # noqa: E402
+from ghum_dr.model_drjit import model_family  # noqa: E402
 
 _ad = backend.array_namespace()
 Float, UInt32, TensorXf = _ad.Float, _ad.UInt32, _ad.TensorXf
@@ -353,7 +354,7 @@ def build_keypoints(model=None) -> dict:
     if model is None:
         from ghum_dr.model_drjit import load
         model = load("ghum-artist")
-    if model.name.split("-")[0] != "ghum":
+    if model_family(model.name) != "ghum":
         raise ValueError("Keypoints are defined on GHUM; other models map them at load.")
     mesh = _Mesh(model)
     points = {}
@@ -544,7 +545,7 @@ def _surface_on_model(model, kset: KeypointSet):
 
 def _is_ghum_topology(model) -> bool:
     data = keypoint_definitions()
-    return (model.name.split("-")[0] == "ghum" and len(model.faces) == data["n_faces"]  # artist or trained
+    return (model_family(model.name) == "ghum" and len(model.faces) == data["n_faces"]  # artist or trained
             and model.n_vertices == data["n_vertices"])
 
 

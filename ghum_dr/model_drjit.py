@@ -647,6 +647,7 @@ class GhumModel:
     def __init__(self, name: str, arrays: dict, skeleton: Skeleton):
         _check_arrays(name, arrays, skeleton)
         self.name = name
+        self.family = model_family(name)  # "ghum" or "ghuml": the mesh topology
         self.skeleton = skeleton
         self.faces = np.asarray(arrays["triangles"], np.int64)
         self.quads = np.asarray(arrays["quads"], np.int64)
@@ -1009,6 +1010,11 @@ def _check_arrays(name: str, arrays: dict, skeleton: Skeleton) -> None:
 
 
 MODEL_NAMES = ("ghum", "ghuml")
+
+
+def model_family(name: str) -> str:
+    """The topology family of a model name: "ghum-trained" -> "ghum", "ghuml-artist" -> "ghuml"."""
+    return str(name).lower().split("-")[0]
 # Every loadable name -> its asset file stem in ghum_dr/assets/. "ghum"/"ghuml" are the
 # default models, still the artist ones (docs/training.md, "Default model", says what
 # blocks the switch); "-artist" is the untrained template (MakeHuman's rig and PCA spaces),
@@ -1044,7 +1050,7 @@ def load(name: str = "ghum") -> GhumModel:
         raise ValueError(f"Unknown model {name!r}; choose one of {tuple(MODEL_FILES)}.")
     path = asset_path(key)
     if not path.is_file():
-        base = key.split("-")[0]
+        base = model_family(key)
         hint = (f"reinstall ghum_dr or train it with `ghum-dr train ghum_dr/train/configs/full_{base}.json "
                 f"--install` (the artist model {base + '-artist'!r} is rebuilt by `python -m ghum_dr.template.build`)"
                 if MODEL_FILES[key].startswith("trained")

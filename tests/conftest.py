@@ -33,7 +33,7 @@ def load_named(request, name):
     """Model ``name`` by name, whatever ``load("ghum")`` is: the default fixture's instance
     when both names load the same asset (one set of compiled kernels), skipped when absent."""
     files = ghum_dr.model_drjit.MODEL_FILES
-    default = name.split("-")[0]
+    default = ghum_dr.model_drjit.model_family(name)
     if files[name] == files[default]:
         return request.getfixturevalue(default)
     if not ghum_dr.model_drjit.asset_path(name).is_file():

@@ -411,9 +411,8 @@ def _check_template(model) -> None:
     learned = [name for name in ("shape_decoder", "expression_decoder", "pose_correctives")
                if getattr(model, name, None) is not None]
     if learned:
-        base = model.name.split("-")[0]
         raise ValueError(f"register_scan deforms the artist template, but model {model.name!r} has "
-                         f"learned layers ({', '.join(learned)}); pass ghum_dr.load({base + '-artist'!r}).")
+                         f"learned layers ({', '.join(learned)}); pass ghum_dr.load({model.family + '-artist'!r}).")
 
 
 def _edge_length(vertices, edges) -> float:
@@ -522,7 +521,7 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     timings["acap_s"] = time.perf_counter() - t0
     posed = prob.art.pose(rest, theta, translation)
     timings["total_s"] = time.perf_counter() - start
-    return Registration(posed.vertices, rest.copy(), theta, translation, beta, A.copy(), model.name.split("-")[0], history,
+    return Registration(posed.vertices, rest.copy(), theta, translation, beta, A.copy(), model.family, history,
                         {"timings": timings, "scan": scan_report, "kind": kind,
                          "n_landmarks": len(prob.landmarks), "n_landmarks_dropped": n_dropped,
                          "init": init_kind})

@@ -132,7 +132,7 @@ class RegistrationSet:
         """The scan world's ground-truth meshes (``truth/<id>.npz``) as registrations."""
         world = _open_world(world_path)
         items = [it for it in world.items if it.split in splits and it.kind in kinds][:limit]
-        key = MODEL_KEYS[_base_name(model)]
+        key = MODEL_KEYS[model.family]
         verts, rest, subjects, meta, theta, trans = [], {}, [], [], [], []
         for it in items:
             truth = it.load_truth()
@@ -161,8 +161,8 @@ class RegistrationSet:
             if it.split not in splits or it.kind not in kinds or not path.is_file():
                 continue
             with np.load(path, allow_pickle=False) as r:
-                if str(r["model"]) != _base_name(model):
-                    raise DataError(f"{path} registers model {str(r['model'])!r}, not {_base_name(model)!r}.")
+                if str(r["model"]) != model.family:
+                    raise DataError(f"{path} registers model {str(r['model'])!r}, not {model.family!r}.")
                 expected = {"vertices": (model.n_vertices, 3), "rest_vertices": (model.n_vertices, 3),
                             "theta": (model.skeleton.n_dofs,), "translation": (3,)}
                 for key, shape in expected.items():
@@ -183,14 +183,10 @@ class RegistrationSet:
                                np.asarray(theta), np.asarray(trans), source=f"registrations {folder}")
 
 
-def _base_name(model) -> str:
-    return "ghuml" if str(model.name).startswith("ghuml") else "ghum"
-
-
 def _rest_in(model, truth) -> np.ndarray:
     """The subject's rest shape in ``model``'s topology (GHUML via its correspondence)."""
     rest = np.asarray(truth.rest_ghum_vertices, np.float64)
-    if _base_name(model) == "ghum":
+    if model.family == "ghum":
         return rest
     a = model.arrays
     if "correspondence_triangle" not in a:

@@ -19,7 +19,7 @@ from ghum_dr.template.mesh import ghum_mesh
 
 def to_model_topology(model, ghum_meshes: np.ndarray) -> np.ndarray:
     """(M, 13524, 3) GHUM-topology meshes -> (M, V, 3) in ``model``'s topology."""
-    if not model.name.startswith("ghuml"):
+    if model.family != "ghuml":
         return ghum_meshes
     a = model.arrays
     triangles = _ghum_triangles()
