@@ -151,28 +151,35 @@ def mi_tensor(flat, shape):
 
 @pytest.mark.slow
 def test_flow_prior_recovers_at_least_as_well_as_no_prior(ghum):
-    """Monocular keypoint-only recovery of a held-out mocap pose (96 px, 3 inits, short
-    budgets): the flow-prior fit's body joints are no worse than the no-prior fit's."""
+    """Monocular keypoint-only recovery of four held-out mocap poses (96 px, 3 inits, short
+    budgets): with the flow prior, the mean translation-aligned body-joint error is no worse than
+    without a prior.
+
+    Four cases and a 3 mm margin because one case is not a measurement: the LLVM backend's
+    threaded scatter-add reductions make the gradients differ in the last bits from run to run,
+    and a monocular fit amplifies that to +-5 mm aligned (+-40 mm unaligned, mostly depth)."""
     from ghum_dr.keypoints import keypoints_numpy
     from ghum_dr.prior import load_mocap_poses
 
     from test_fit import ring_cameras, true_params
 
-    p = true_params(ghum, seed=21)
     frames = load_mocap_poses("test")
-    p.theta[0, 3:] = ghum.skeleton.clamp(frames[len(frames) // 3])[3:]
-    out = ghum(p)
-    cam = ring_cameras(1, 96)[0]
-    pts = cam.project(keypoints_numpy(ghum, out, KP_SET)[0])
-    targets = [FitTargets(camera=cam, keypoints={KP_SET: (pts, np.ones(len(pts)))})]
     body = [i for i, j in enumerate(ghum.skeleton.joints) if j.group == "body"]
-    truth = out.joints.numpy()[0][body]
-
-    def error_mm(**kw):
-        r = fit(ghum, targets, quick_config(inits=("rest", "turn_left", "turn_right"), top_k=2,
-                                            global_iterations=30, body_iterations=60,
-                                            shape_iterations=40, full_iterations=30, **kw))
-        return np.linalg.norm(r.joints[body] - truth, axis=1).mean() * 1e3
-
-    none, flow = error_mm(w_pose_prior=0.0), error_mm(pose_prior="flow")
-    assert flow <= none + 2.0, (flow, none)
+    cam = ring_cameras(1, 96)[0]
+    cases = 4
+    errors = {"none": [], "flow": []}
+    for case in range(cases):
+        p = true_params(ghum, seed=21 + case)
+        p.theta[0, 3:] = ghum.skeleton.clamp(frames[(case + 1) * len(frames) // (cases + 1)])[3:]
+        out = ghum(p)
+        pts = cam.project(keypoints_numpy(ghum, out, KP_SET)[0])
+        targets = [FitTargets(camera=cam, keypoints={KP_SET: (pts, np.ones(len(pts)))})]
+        truth = out.joints.numpy()[0][body]
+        for name, kw in (("none", dict(w_pose_prior=0.0)), ("flow", dict(pose_prior="flow"))):
+            r = fit(ghum, targets, quick_config(inits=("rest", "turn_left", "turn_right"), top_k=2,
+                                                global_iterations=30, body_iterations=60,
+                                                shape_iterations=40, full_iterations=30, **kw))
+            d = r.joints[body] - truth
+            errors[name].append(np.linalg.norm(d - d.mean(0), axis=1).mean() * 1e3)
+    none, flow = np.mean(errors["none"]), np.mean(errors["flow"])
+    assert flow <= none + 3.0, errors
