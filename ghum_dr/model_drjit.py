@@ -156,6 +156,7 @@ class _Structure:
     psd_hidden: int = 0            # PSD hidden units H (0: no PSD inside the kernels)
     psd_rank: int = 0              # rank r of a factorised PSD output layer (0: not factorised)
     psd_groups: tuple = ()         # PSD group (index into PSD_GROUPS) of every joint
+    psd_angles: tuple = ()         # theta index of every joint's x/y/z angle (-1: not free)
 
     @property
     def psd_latents(self) -> int:
@@ -177,13 +178,56 @@ def forward_arrays(s: _Structure, batch: int, model: dict, theta, translation, b
     trained (``regress_from_vertices``), when they are regressed from the rest vertices.
 
     Trained models (``s.shape_layers`` / ``expression_layers`` / ``psd_hidden``) add a few
-    tiny kernels in front: the VAE decoders' hidden layers turn beta into the latents of
-    the linear bases, and the PSD's hidden units become one more set of latents of the
-    rest shape, with its output layer as their basis (:func:`_psd_latents`).
+    tiny kernels in front (:func:`_learned_front`): the VAE decoders' hidden layers turn
+    beta into the latents of the linear bases, and the PSD's hidden units become one more
+    set of latents of the rest shape, with its output layer as their basis.
     """
-    beta_b, beta_f = _decode_latents(s, batch, model, beta_b, beta_f)
-    psd = _psd_latents(s, batch, model, theta) if s.psd_hidden else None
-    latents = (beta_b, beta_f)
+    front = _learned_front(s, batch, model, theta, beta_b, beta_f)
+    return _posed(s, batch, model, theta, translation, front.latents, front.psd, correctives,
+                  regress_from_vertices)
+
+
+@dataclasses.dataclass
+class _Front:
+    """What :func:`_learned_front` computes: the latents (beta_b', beta_f') of the linear
+    bases, the PSD latents (B*r or None), and the pre-activations the VJP reads:
+    ``decoder_pre[prefix]`` one (B*n_l) array per decoder layer, ``psd_pre`` the (B*H)
+    hidden pre-activations of the 4 PSD groups."""
+
+    latents: tuple
+    psd: Float | None
+    decoder_pre: dict
+    psd_pre: list
+
+
+def _front_state(s: _Structure, front: _Front) -> dict:
+    """The arrays of ``front`` a frozen primal returns for its VJP: only those it computed
+    (a frozen function must not return its inputs, here the latents of linear spaces)."""
+    state = {"decoder_pre": front.decoder_pre, "psd_pre": front.psd_pre}
+    for key, latent, layers in zip(_DECODERS, front.latents, (s.shape_layers, s.expression_layers)):
+        if layers:
+            state[key] = latent
+    if front.psd is not None:
+        state["psd"] = front.psd
+    return state
+
+
+def _front_from_state(state: dict, beta_b, beta_f) -> _Front:
+    """The inverse of :func:`_front_state`, given the primal's beta inputs."""
+    latents = (state.get("shape_decoder", beta_b), state.get("expression_decoder", beta_f))
+    return _Front(latents, state.get("psd"), state["decoder_pre"], state["psd_pre"])
+
+
+def _learned_front(s: _Structure, batch: int, model: dict, theta, beta_b, beta_f) -> _Front:
+    """The learned layers in front of the linear model (pass-through for the artist)."""
+    latents, decoder_pre = _decode_latents(s, batch, model, beta_b, beta_f)
+    psd, psd_pre = _psd_latents(s, batch, model, theta) if s.psd_hidden else (None, [])
+    return _Front(latents, psd, decoder_pre, psd_pre)
+
+
+def _posed(s: _Structure, batch: int, model: dict, theta, translation, latents, psd, correctives,
+           regress_from_vertices: bool):
+    """Joint centres, forward kinematics and skinning from the latents of the linear bases."""
     rest = _rest_by_gemm(s, batch, model, latents, psd) if batch >= GEMM_MIN_BATCH else None
     if regress_from_vertices:
         centres = _regress_joints(s, batch, model, latents)
@@ -207,29 +251,69 @@ def _dense(x: Float, weight: Float, batch: int, n_in: int, n_out: int, bias: Flo
 
 
 def _dense_prelu(x: Float, weight: Float, bias: Float, slope: Float, batch: int, n_in: int,
-                 n_out: int) -> Float:
-    """One decoder layer PReLU(x W + b) (see :func:`_dense`; slopes (n_out))."""
-    value = _dense(x, weight, batch, n_in, n_out, bias)
+                 n_out: int) -> tuple[Float, Float]:
+    """One decoder layer: (z, PReLU(z)) with z = x W + b (see :func:`_dense`; slopes (n_out))."""
+    z = _dense(x, weight, batch, n_in, n_out, bias)
     o = dr.arange(UInt32, batch * n_out) % n_out
-    return dr.maximum(value, 0) + dr.gather(Float, slope, o, mode=DIRECT) * dr.minimum(value, 0)
+    return z, dr.maximum(z, 0) + dr.gather(Float, slope, o, mode=DIRECT) * dr.minimum(z, 0)
+
+
+def _dense_prelu_vjp(grad: Float, z: Float, weight: Float, slope: Float, batch: int, n_in: int,
+                     n_out: int) -> Float:
+    """The input gradient (B*n_in) of :func:`_dense_prelu` from its output gradient (B*n_out):
+    W (PReLU'(z) * grad), one lane per input and the n_out products unrolled -- gathers
+    only, where reverse-mode AD would scatter-add every product onto the few inputs."""
+    i = dr.arange(UInt32, batch * n_in)
+    b, k = i // n_in, i % n_in
+    value = Float(0.0)
+    for o in range(n_out):
+        row = b * n_out + o
+        pre = dr.gather(Float, z, row, mode=DIRECT)
+        g = dr.gather(Float, grad, row, mode=DIRECT)
+        g = dr.select(pre > 0, g, g * dr.gather(Float, slope, UInt32(o), mode=DIRECT))
+        value = dr.fma(g, dr.gather(Float, weight, k * n_out + o, mode=DIRECT), value)
+    return value
+
+
+_DECODERS = ("shape_decoder", "expression_decoder")
+
+
+def _decoder_widths(s: _Structure) -> dict:
+    return {"shape_decoder": s.shape_layers, "expression_decoder": s.expression_layers}
 
 
 def _decode_latents(s: _Structure, batch: int, model: dict, beta_b, beta_f):
     """The VAE decoders' hidden layers (:class:`LatentMLP`): beta -> g(beta) - g(0), the
-    latents of the linear bases. Both decoders advance together, so their equal-width
-    layers share a kernel. Linear spaces pass through."""
-    x = {"shape_decoder": beta_b, "expression_decoder": beta_f}
-    widths = {"shape_decoder": s.shape_layers, "expression_decoder": s.expression_layers}
+    latents of the linear bases, and every layer's pre-activation. Both decoders advance
+    together, so their equal-width layers share a kernel. Linear spaces pass through."""
+    x = dict(zip(_DECODERS, (beta_b, beta_f)))
+    pre = {prefix: [] for prefix in _DECODERS}
+    widths = _decoder_widths(s)
     for l in range(max(len(w) for w in widths.values()) - 1):
         for prefix, w in widths.items():
             if l < len(w) - 1:
-                x[prefix] = _dense_prelu(x[prefix], model[f"{prefix}_w{l}"], model[f"{prefix}_b{l}"],
-                                         model[f"{prefix}_a{l}"], batch, w[l], w[l + 1])
+                z, x[prefix] = _dense_prelu(x[prefix], model[f"{prefix}_w{l}"], model[f"{prefix}_b{l}"],
+                                            model[f"{prefix}_a{l}"], batch, w[l], w[l + 1])
+                pre[prefix].append(z)
                 if l == len(w) - 2:  # zero latents stay the mean body (GhumModel._fold_decoder_offsets)
                     x[prefix] = x[prefix] - dr.gather(Float, model[f"{prefix}_offset"],
                                                       dr.arange(UInt32, batch * w[-1]) % w[-1])
-        dr.eval(*x.values())
-    return x["shape_decoder"], x["expression_decoder"]
+        dr.eval(*x.values(), *(p[-1] for p in pre.values() if p))
+    return (x["shape_decoder"], x["expression_decoder"]), pre
+
+
+def _decoders_vjp(s: _Structure, batch: int, model: dict, pre: dict, grads: tuple) -> tuple:
+    """(beta_b, beta_f) gradients from the gradients of the decoded latents, layer by layer
+    backwards (:func:`_dense_prelu_vjp`); linear spaces pass through."""
+    g = dict(zip(_DECODERS, grads))
+    widths = _decoder_widths(s)
+    for l in reversed(range(max(len(w) for w in widths.values()) - 1)):
+        for prefix, w in widths.items():
+            if l < len(w) - 1 and g[prefix] is not None:
+                g[prefix] = _dense_prelu_vjp(g[prefix], pre[prefix][l], model[f"{prefix}_w{l}"],
+                                             model[f"{prefix}_a{l}"], batch, w[l], w[l + 1])
+        dr.eval(*(v for v in g.values() if v is not None))
+    return g["shape_decoder"], g["expression_decoder"]
 
 
 def _rotation_features(theta: Float, dof_index: UInt32, batch: int, n_joints: int, n_dofs: int) -> Float:
@@ -249,28 +333,92 @@ def _rotation_features(theta: Float, dof_index: UInt32, batch: int, n_joints: in
     return value
 
 
-def _psd_latents(s: _Structure, batch: int, model: dict, theta: Float) -> Float:
+def _psd_latents(s: _Structure, batch: int, model: dict, theta: Float) -> tuple[Float, list]:
     """(B*r) latents of the PSD output layer: the (B*H) hidden units of
-    :class:`PoseSpaceDeformation` (rest response subtracted; one lane per (row, unit) sums
-    its 4 groups' masked products, the 9J features unrolled), times its projection (H, r)
-    when the output layer is factorised."""
-    n_in, n = 9 * s.n_joints, s.psd_hidden
-    features = _rotation_features(theta, model["dof_index"], batch, s.n_joints, s.n_dofs)
-    dr.eval(features)  # read by every hidden unit
+    :class:`PoseSpaceDeformation` (rest response subtracted; one lane per (row, unit)
+    computes the joints' rotation features and sums its 4 groups' masked products, all
+    unrolled), times its projection (H, r)
+    when the output layer is factorised. Also returns the 4 groups' (B*H) pre-activations."""
+    n = s.psd_hidden
     i = dr.arange(UInt32, batch * n)
     b, k = i // n, i % n
     bias = dr.gather(Float, model["psd_hidden_bias"], k, mode=DIRECT)
     groups = [bias] * len(PSD_GROUPS)
-    for f in range(n_in):
-        g = s.psd_groups[f // 9]
-        groups[g] = dr.fma(dr.gather(Float, features, b * n_in + f, mode=SMALL),
-                           dr.gather(Float, model["psd_hidden_weight"], f * n + k, mode=DIRECT), groups[g])
+    for j in range(s.n_joints):  # every lane recomputes the features: no kernel in front
+        rotation = None
+        for axis in range(3):
+            dof = s.psd_angles[3 * j + axis]
+            if dof >= 0:
+                step = _axis_rotation(axis, dr.gather(Float, theta, b * s.n_dofs + dof, mode=DIRECT))
+                rotation = step if rotation is None else rotation @ step
+        if rotation is None:
+            continue
+        g = s.psd_groups[j]
+        for e in range(9):
+            feature = rotation[e // 3][e % 3] - (1.0 if e % 4 == 0 else 0.0)
+            groups[g] = dr.fma(feature, dr.gather(Float, model["psd_hidden_weight"], (9 * j + e) * n + k,
+                                                  mode=DIRECT), groups[g])
     hidden = sum(dr.maximum(h, 0) for h in groups) - len(groups) * dr.maximum(bias, 0)
-    dr.eval(hidden)
+    dr.eval(hidden, *groups)
     if s.psd_rank:
         hidden = _dense(hidden, model["psd_projection"], batch, n, s.psd_rank)
         dr.eval(hidden)  # read by every vertex
-    return hidden
+    return hidden, groups
+
+
+def _axis_rotation_derivative(axis: int, angle: Float) -> Matrix3f:
+    """d/d(angle) of :func:`_axis_rotation`."""
+    c, s = dr.cos(angle), dr.sin(angle)
+    zero = Float(0.0)
+    if axis == 0:
+        return Matrix3f(zero, zero, zero, zero, -s, -c, zero, c, -s)
+    if axis == 1:
+        return Matrix3f(-s, zero, c, zero, zero, zero, -c, zero, -s)
+    return Matrix3f(-s, -c, zero, c, -s, zero, zero, zero, zero)
+
+
+def _psd_vjp(s: _Structure, batch: int, model: dict, theta: Float, group_pre: list, grad: Float) -> Float:
+    """The theta gradient (B*n_dofs) of :func:`_psd_latents` from its latents' gradient
+    (B*r): one lane per (row, angle) takes the hidden units' gradient (projection
+    transposed, ReLU mask of its joint's group), the 9 features' gradient (its joint's rows
+    of the hidden layer) and the rotation's derivative -- gathers only, no atomics."""
+    n, rank = s.psd_hidden, s.psd_rank
+    i = dr.arange(UInt32, batch * s.n_dofs)
+    b, d = i // s.n_dofs, i % s.n_dofs
+    slot = dr.gather(UInt32, model["dof_slot"], d)
+    j, own_axis = slot // 3, slot % 3
+    group = dr.gather(UInt32, model["psd_joint_group"], j)
+    unit = []
+    for k in range(n):
+        if rank:
+            g = Float(0.0)
+            for r in range(rank):
+                g = dr.fma(dr.gather(Float, grad, b * rank + r, mode=DIRECT),
+                           dr.gather(Float, model["psd_projection"], UInt32(k * rank + r), mode=DIRECT), g)
+        else:
+            g = dr.gather(Float, grad, b * n + k, mode=DIRECT)
+        pre = Float(0.0)
+        for index, values in enumerate(group_pre):
+            pre = dr.select(group == index, dr.gather(Float, values, b * n + k, mode=DIRECT), pre)
+        unit.append(dr.select(pre > 0, g, 0.0))
+    angles = []
+    for axis in range(3):
+        dof = dr.gather(UInt32, model["dof_index"], j * 3 + axis)
+        angles.append(dr.gather(Float, theta, b * s.n_dofs + dof, dof < s.n_dofs, mode=DIRECT))
+    rotations = [_axis_rotation(axis, a) for axis, a in enumerate(angles)]
+    derivative = dr.zeros(Matrix3f)
+    for axis in range(3):
+        factors = list(rotations)
+        factors[axis] = _axis_rotation_derivative(axis, angles[axis])
+        derivative = dr.select(own_axis == axis, factors[0] @ factors[1] @ factors[2], derivative)
+    value = Float(0.0)
+    for e in range(9):
+        feature_grad = Float(0.0)
+        for k in range(n):
+            weight = dr.gather(Float, model["psd_hidden_weight"], (9 * j + e) * n + k, mode=DIRECT)
+            feature_grad = dr.fma(unit[k], weight, feature_grad)
+        value = dr.fma(feature_grad, derivative[e // 3][e % 3], value)
+    return value
 
 
 def _rest_by_gemm(s: _Structure, batch: int, model: dict, latents, psd=None):
@@ -431,40 +579,60 @@ class _Runner:
 
     def __init__(self, structure: _Structure, batch: int):
         def primal(model, theta, translation, beta_b, beta_f, correctives=None, regress_from_vertices=False):
+            """(vertices, joints, front): the learned front's arrays are kept for the VJP."""
+            front = _learned_front(structure, batch, model, theta, beta_b, beta_f)
+            vertices, joints = _posed(structure, batch, model, theta, translation, front.latents, front.psd,
+                                      correctives, regress_from_vertices)
+            return vertices, joints, _front_state(structure, front)
+
+        def primal_unfrozen(model, theta, translation, beta_b, beta_f, correctives=None, regress_from_vertices=False):
             return forward_arrays(structure, batch, model, theta, translation, beta_b, beta_f,
                                   correctives, regress_from_vertices)
 
-        def vjp(model, inputs, grad_vertices, grad_joints, flags):
+        def vjp(model, inputs, front, grad_vertices, grad_joints, flags):
+            """Reverse mode through the posing stage; the learned front (the primal's, not
+            recomputed) is transposed by hand (:func:`_decoders_vjp`, :func:`_psd_vjp`)."""
             model_flags, input_flags = flags  # fixed per frozen copy (see _vjp_for)
             model = dict(model)
             for key in model_flags:
                 model[key] = Float(model[key])
                 dr.enable_grad(model[key])
-            inputs = [Float(x) for x in inputs]
-            for x, on in zip(inputs, input_flags):
+            theta, translation, beta_b, beta_f, *correctives = [Float(x) for x in inputs]
+            front = _front_from_state(front, beta_b, beta_f)
+            latents = tuple(Float(x) for x in front.latents)  # leaves of the posing stage
+            leaves = [theta, translation, *latents, *correctives]
+            for x, on in zip(leaves, input_flags):
                 if on:
                     dr.enable_grad(x)
-            vertices, joints = primal(model, *inputs, regress_from_vertices=bool(set(model_flags) & REGRESSOR_INPUTS))
+            psd = None if front.psd is None else Float(front.psd)
+            if psd is not None and input_flags[0]:
+                dr.enable_grad(psd)
+            vertices, joints = _posed(structure, batch, model, theta, translation, latents, psd,
+                                      correctives[0] if correctives else None,
+                                      bool(set(model_flags) & REGRESSOR_INPUTS))
             dr.set_grad(vertices, grad_vertices)
             dr.set_grad(joints, grad_joints)
             dr.enqueue(dr.ADMode.Backward, vertices, joints)
             dr.traverse(dr.ADMode.Backward)
-            return ([dr.grad(model[k]) for k in model_flags],
-                    [dr.grad(x) for x, on in zip(inputs, input_flags) if on])
+            grads = [dr.grad(x) if on else None for x, on in zip(leaves, input_flags)]
+            grads[2:4] = _decoders_vjp(structure, batch, model, front.decoder_pre, tuple(grads[2:4]))
+            if psd is not None and input_flags[0]:
+                grads[0] = grads[0] + _psd_vjp(structure, batch, model, Float(inputs[0]), front.psd_pre, dr.grad(psd))
+            return ([dr.grad(model[k]) for k in model_flags], [g for g in grads if g is not None])
 
         self.primal = dr.freeze(primal)
         self._vjp_source = vjp
         self._vjps = {}
-        self.primal_unfrozen = primal
+        self.primal_unfrozen = primal_unfrozen
 
-    def vjp(self, model, inputs, grad_vertices, grad_joints, flags):
+    def vjp(self, model, inputs, front, grad_vertices, grad_joints, flags):
         """The frozen VJP for this combination of gradient flags. One frozen function per
         combination: a frozen function replayed with other Python-side flags would return
         the recorded (wrong) set of gradients."""
         if flags not in self._vjps:
             source = self._vjp_source
-            self._vjps[flags] = dr.freeze(lambda m, i, gv, gj: source(m, i, gv, gj, flags))
-        return self._vjps[flags](model, inputs, grad_vertices, grad_joints)
+            self._vjps[flags] = dr.freeze(lambda m, i, f, gv, gj: source(m, i, f, gv, gj, flags))
+        return self._vjps[flags](model, inputs, front, grad_vertices, grad_joints)
 
 
 class _ForwardOp(dr.CustomOp):
@@ -477,13 +645,14 @@ class _ForwardOp(dr.CustomOp):
         self.inputs = list(inputs)
         self.model_flags, self.input_flags = flags  # dr.custom detaches before eval
         self.runner = runner
-        return runner.primal(self.model, *self.inputs,
-                             regress_from_vertices=bool(set(self.model_flags) & REGRESSOR_INPUTS))
+        vertices, joints, self.front = runner.primal(
+            self.model, *self.inputs, regress_from_vertices=bool(set(self.model_flags) & REGRESSOR_INPUTS))
+        return vertices, joints
 
     def backward(self):
         grad_vertices, grad_joints = self.grad_out()
         model_grads, input_grads = self.runner.vjp(
-            self.model, self.inputs, grad_vertices, grad_joints, (self.model_flags, self.input_flags))
+            self.model, self.inputs, self.front, grad_vertices, grad_joints, (self.model_flags, self.input_flags))
         for key, grad in zip(self.model_flags, model_grads):
             self.set_grad_in(key, grad)
         grads = iter(input_grads)
@@ -874,6 +1043,7 @@ class GhumModel:
                 raise ValueError(f"pose_correctives has {psd.hidden_weight.shape[0]} pose features; "
                                  f"expected 9 x {self.skeleton.n_joints} joints.")
             groups = tuple(PSD_GROUPS.index(j.group) for j in self.skeleton.joints)
+            arrays["psd_joint_group"] = UInt32(np.array(groups, np.uint32))
             arrays["psd_hidden_weight"] = _float(psd.hidden_weight.numpy())
             arrays["psd_hidden_bias"] = _float(psd.hidden_bias.numpy())
             arrays["psd_output"] = _float(psd.output_weight.numpy())
@@ -883,10 +1053,17 @@ class GhumModel:
             self.structure, shape_layers=widths.get("shape_decoder", ()),
             expression_layers=widths.get("expression_decoder", ()),
             psd_hidden=0 if psd is None else int(psd.hidden_weight.shape[1]), psd_groups=groups,
+            psd_angles=() if psd is None else tuple(int(x) for x in self._psd_angles()),
             psd_rank=0 if psd is None or psd.projection is None else int(psd.projection.shape[1]))
         dr.make_opaque(*arrays.values())  # evaluated inputs: a rebuilt dict replays the same recording
         self._kernel_cache = (variables, (structure, arrays), sources)  # sources: keeps the indices taken
         return structure, arrays
+
+    def _psd_angles(self) -> np.ndarray:
+        """(J*3) theta index of every joint's x/y/z angle, -1 where the axis is not free."""
+        angles = np.full((self.skeleton.n_joints, 3), -1)
+        angles[self.skeleton.dof_joint, self.skeleton.dof_axis] = np.arange(self.skeleton.n_dofs)
+        return angles.ravel()
 
     def _runner(self, batch: int, structure: _Structure | None = None, external_correctives: bool = False) -> _Runner:
         """The frozen functions for ``batch`` (default structure: the linear kernels only)."""
@@ -941,6 +1118,7 @@ def _skeleton_arrays(skeleton: Skeleton, frames: np.ndarray) -> dict:
     """Index arrays for the vectorised forward kinematics.
 
     dof_index (J*3): theta position of each joint's x/y/z angle (n_dofs if not free);
+    dof_slot (n_dofs): the inverse, 3 * joint + axis of every angle;
     parents (J): parent index (the root points to itself); ancestors ((D+1)*J): k-th
     ancestor of each joint (J past the root); frames (J, 3, 3) as Matrix3f.
     """
@@ -955,7 +1133,9 @@ def _skeleton_arrays(skeleton: Skeleton, frames: np.ndarray) -> dict:
         previous = ancestors[k - 1]
         has = previous < n
         ancestors[k, has] = np.where(skeleton.parents[previous[has]] < 0, n, skeleton.parents[previous[has]])
-    return {"dof_index": UInt32(dof_index.ravel()), "parents": UInt32(parents.astype(np.uint32)),
+    return {"dof_index": UInt32(dof_index.ravel()),
+            "dof_slot": UInt32((3 * skeleton.dof_joint + skeleton.dof_axis).astype(np.uint32)),
+            "parents": UInt32(parents.astype(np.uint32)),
             "ancestors": UInt32(ancestors.ravel()),
             "frames": Matrix3f(np.ascontiguousarray(np.transpose(frames, (1, 2, 0)), np.float32))}
 

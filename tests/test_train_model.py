@@ -173,6 +173,31 @@ def test_learned_model_gradients_match_finite_differences(learned, field):
         assert grad[idx] == pytest.approx(fd, rel=3e-2, abs=1e-2 * np.abs(grad).max()), (field, idx)
 
 
+@pytest.mark.parametrize("factorised", [False, True])
+def test_hand_transposed_vjp_matches_reverse_mode_ad(learned, factorised):
+    """The frozen VJP transposes the decoders and the PSD by hand (gathers, no atomics);
+    reverse-mode AD through the same kernels (``frozen=False``) gives the same gradients
+    of every input, at batch 1 (per-vertex gathers) and 9 (GEMMs)."""
+    psd = learned.pose_correctives
+    if factorised:
+        learned.pose_correctives = factorise(psd, learned.sample(64, seed=3, pose_scale=0.4).theta, 5)[0]
+    try:
+        for batch in (1, 9):
+            p = learned.sample(batch, seed=batch + 20, pose_scale=0.4)
+            w = np.random.default_rng(batch).normal(size=(batch, learned.n_vertices, 3)).astype(np.float32)
+            grads = []
+            for frozen in (True, False):
+                q = p.to_drjit(requires_grad=True)
+                out = learned(q, frozen=frozen)
+                dr.backward(dr.sum(out.vertices.array * TensorXf(w).array) + dr.sum(out.joints.array))
+                grads.append({f: dr.grad(getattr(q, f)).numpy().copy() for f in ("theta", "translation", "beta_b", "beta_f")})
+            for field, value in grads[1].items():
+                assert np.abs(value).max() > 0, field
+                assert np.abs(grads[0][field] - value).max() <= 1e-5 * np.abs(value).max(), (batch, field)
+    finally:
+        learned.pose_correctives = psd
+
+
 def test_trainable_learned_parts_run_in_front_with_gradients(learned):
     """Grad-enabled PSD weights take the in-front path: same output, and the gradient of
     an output-layer entry matches finite differences."""
