@@ -16,6 +16,12 @@ Writes ``OUT/fit_speed.json`` and prints a summary. Sections:
 - ``fit``: whole monocular fits (default :class:`FitConfig`, plus ``render_size`` 256) of
   the synthetic recovery case of ``tests/test_fit.py``: wall time (target <= 60 s), time
   per stage, mean body-joint error (no alignment and translation-aligned), IoU, shape error.
+- ``recovery`` (``OUT/fit_recovery.json``): the monocular recovery case (default
+  :class:`FitConfig`, 128 px) drawn with ``--recovery-seeds`` on each of
+  ``--recovery-models`` (default: the artist and the trained GHUM), every model fitting its
+  own truths: per-case and mean joint errors (raw and translation-aligned), IoU, shape
+  error. One case is one draw of an ill-posed problem (depth vs body size); compare means.
+  Rows are checkpointed, so an interrupted run resumes.
 - ``optimizers``: L-BFGS-B vs projected Adam from the same starts: (a) each render-free
   stage (global, body, shape) and the render stage (full) run from the state the default
   pipeline reaches before it, recording the objective after every evaluation and the
@@ -55,13 +61,14 @@ def load_avg():
 
 
 # ----------------------------------------------------------------------------- the case
-def synthetic_case(model, n_views, size, parts=False):
-    """The recovery case of tests/test_fit.py (same truth, cameras and targets)."""
+def synthetic_case(model, n_views, size, parts=False, seed=3):
+    """The recovery case of tests/test_fit.py (same truth, cameras and targets; ``seed``
+    draws another truth the same way)."""
     from ghum_dr.fit import FitTargets
     from ghum_dr.keypoints import keypoints_numpy
     from ghum_dr.scenes import SilhouetteRenderer, look_at
 
-    p = model.sample(seed=3, pose_scale=0.12, shape_scale=1.0, expression_scale=0.5)
+    p = model.sample(seed=seed, pose_scale=0.12, shape_scale=1.0, expression_scale=0.5)
     p.theta[0, :3] = [0.05, np.radians(20), 0.0]
     p.translation[0] = [0.05, 0.0, 0.1]
     out = model(p)
@@ -260,6 +267,41 @@ def bench_optimizers(model) -> dict:
     return res
 
 
+def bench_recovery(names, seeds, path) -> dict:
+    """Monocular recovery of ``seeds`` truths per model, resumable (rows in ``path``)."""
+    from tqdm import tqdm
+
+    import ghum_dr
+    from ghum_dr.fit import FitConfig, fit
+    from ghum_dr.io import atomic_path, commit
+
+    rows = json.loads(open(path).read())["rows"] if os.path.isfile(path) else []
+    done = {(r["model"], r["seed"]) for r in rows}
+    todo = [(n, s) for n in names for s in seeds if (n, s) not in done]
+    models = {}
+    for name, seed in tqdm(todo, desc="recovery fits"):
+        model = models.setdefault(name, ghum_dr.load(name))
+        p, out, targets = synthetic_case(model, 1, 128, seed=seed)
+        row = {"model": name, "seed": seed, **metrics(model, fit(model, targets, FitConfig(progress=False)), p, out)}
+        rows.append(row)
+        print(f"  {name} seed {seed}: {row['joint_error_mm']:.1f} mm "
+              f"(aligned {row['joint_error_translation_aligned_mm']:.1f}), IoU {row['iou'][0]:.3f}")
+        final, tmp = atomic_path(path)
+        tmp.write_text(json.dumps({"rows": rows}, indent=1, default=float))
+        commit(tmp, final)
+    summary = {}
+    for name in names:
+        mine = [r for r in rows if r["model"] == name and r["seed"] in seeds]
+        summary[name] = {key: float(np.mean([r[key] for r in mine])) for key in
+                         ("joint_error_mm", "joint_error_translation_aligned_mm", "shape_error_mm",
+                          "mean_shape_error_mm")}
+        summary[name]["median_joint_error_mm"] = float(np.median([r["joint_error_mm"] for r in mine]))
+        summary[name]["cases"] = len(mine)
+        print(f"  {name}: mean {summary[name]['joint_error_mm']:.1f} mm, aligned "
+              f"{summary[name]['joint_error_translation_aligned_mm']:.1f} mm over {len(mine)} cases")
+    return {"seeds": list(seeds), "summary": summary, "rows": rows}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=os.path.join(REPO, "benchmarks", "results"))
@@ -267,13 +309,16 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=256, help="per-iteration benchmark resolution")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--quick", action="store_true", help="3 repeats, default-size fit only")
-    ap.add_argument("--skip", nargs="*", default=[], choices=("iteration", "fit", "optimizers"))
+    ap.add_argument("--skip", nargs="*", default=[], choices=("iteration", "fit", "recovery", "optimizers"))
+    ap.add_argument("--recovery-models", nargs="+", default=["ghum-artist", "ghum-trained"])
+    ap.add_argument("--recovery-seeds", nargs="+", type=int, default=list(range(3, 11)))
     args = ap.parse_args(argv)
 
     import drjit as dr
     import mitsuba as mi
 
     import ghum_dr
+    from ghum_dr.io import atomic_path, commit
 
     model = ghum_dr.load(args.model)
     report = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
@@ -289,12 +334,20 @@ def main(argv=None) -> int:
         print("whole monocular fits")
         report["fit"] = bench_fits(model, [128] if args.quick else [128, 256],
                                    ["lbfgsb"] if args.quick else ["lbfgsb", "adam", "auto"])
+    if "recovery" not in args.skip:
+        print("monocular recovery, artist vs trained")
+        os.makedirs(args.out, exist_ok=True)
+        recovery = bench_recovery(args.recovery_models, args.recovery_seeds,
+                                  os.path.join(args.out, "fit_recovery.json"))
+        report["recovery"] = recovery["summary"]
+        final, tmp = atomic_path(os.path.join(args.out, "fit_recovery.json"))
+        tmp.write_text(json.dumps(recovery, indent=1, default=float))
+        commit(tmp, final)
     if "optimizers" not in args.skip:
         print("L-BFGS-B vs Adam per stage (same starts)")
         report["optimizers"] = bench_optimizers(model)
     report["seconds"] = time.perf_counter() - t0
     report["loadavg_end"] = load_avg()
-    from ghum_dr.io import atomic_path, commit
 
     final, tmp = atomic_path(os.path.join(args.out, "fit_speed.json"))
     tmp.write_text(json.dumps(report, indent=1, default=float))

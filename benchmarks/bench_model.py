@@ -913,7 +913,7 @@ def trained_comparison(ghum_dr, results, args) -> dict:
     GHUM-trained, interleaved like :func:`interleaved_speedup`, for every pair whose both
     models were measured. Values: time(a) / time(b) and both sides' medians and minima."""
     measured = {n for n, m in results["models"].items() if m.get("status") == "ok"}
-    pairs = [(f"{n}-trained", n) for n in ("ghum", "ghuml")] + [("ghum-trained", "ghuml-trained")]
+    pairs = [(f"{n}-trained", f"{n}-artist") for n in ("ghum", "ghuml")] + [("ghum-trained", "ghuml-trained")]
     out = {}
     for a, b in pairs:
         if not {a, b} <= measured:

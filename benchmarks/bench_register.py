@@ -54,7 +54,7 @@ def landmark_accuracy(found, truth) -> dict:
     import ghum_dr
     from ghum_dr.keypoints import keypoint_set, keypoint_weights
 
-    ghum = ghum_dr.load("ghum")
+    ghum = ghum_dr.load("ghum-artist")  # the world's truth is in the artist's rig
     out = {}
     for group, names in LANDMARK_GROUPS.items():
         errors = []
@@ -81,7 +81,7 @@ def noise_level_mm(scan_points, truth) -> float:
     outliers excluded). A perfect registration scores this, not zero."""
     import ghum_dr
 
-    a, faces = truth.arrays, np.asarray(ghum_dr.load("ghum").faces)
+    a, faces = truth.arrays, np.asarray(ghum_dr.load("ghum-artist").faces)
     V, tri, ok = truth.ghum_vertices, a["scan_triangle"], ~a["scan_outlier"]
     corners = V[faces[tri]]
     normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
@@ -142,7 +142,7 @@ def run_one(scan, model, kind, truth=None, views=6, cache=None, units="auto"):
     out["stage_seconds"] = {k: round(v, 1) for k, v in reg.report["timings"].items()}
     truth_vertices = None
     if truth is not None:
-        truth_vertices = truth.ghum_vertices if model.name == "ghum" else truth.ghuml_vertices
+        truth_vertices = truth.ghum_vertices if model.family == "ghum" else truth.ghuml_vertices
     out["metrics"] = registration_metrics(model, reg.vertices, clean.points, truth_vertices)
     out["region"] = "all" if kind == "body" else kind
     out["peak_rss_mb"] = round(peak_mb(), 0)
@@ -184,7 +184,7 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     budget = args.limit if args.limit is not None else 10 ** 9
     for name in args.models:
-        model = ghum_dr.load(name)
+        model = ghum_dr.load(f"{ghum_dr.model_drjit.model_family(name)}-artist")  # registration deforms the artist template
         if args.world is not None:
             from ghum_dr.world import World
 

@@ -53,7 +53,7 @@ def region_errors(model, vertices, truth, centre: bool) -> dict:
 
 def truth_of(model, truth, rest: bool):
     ghum_v = truth.rest_ghum_vertices if rest else truth.ghum_vertices
-    if model.name == "ghum":
+    if model.family == "ghum":
         return ghum_v
     if not rest:
         return truth.ghuml_vertices
@@ -112,7 +112,7 @@ def run_subject(world, subject, model, args) -> dict:
         path = args.landmarks / item.id / "landmarks.json" if args.landmarks else None
         return ScanLandmarks.load(path).for_model(model) if path and path.is_file() else None
 
-    cache = args.cache / model.name / f"s{subject:03d}"
+    cache = args.cache / model.family / f"s{subject:03d}"
     cache.mkdir(parents=True, exist_ok=True)
     items = [i for i in world.items if i.subject == subject]
     body = next(i for i in items if i.kind == "body" and i.pose_kind == "neutral")
@@ -134,7 +134,7 @@ def run_subject(world, subject, model, args) -> dict:
     if isinstance(body_reg, dict):   # from the cache: rebuild the fields fusion needs
         body_reg = Registration(body_reg["vertices"], body_reg["rest_vertices"], body_reg["theta"],
                                 body_reg["translation"], body_reg["beta_b"], body_reg["affine"].astype(np.float64),
-                                model.name, [], {})
+                                model.family, [], {})
     scans = [SubjectScan(_world_scan(body), "body", landmarks(body), body.id)]
     scans += [SubjectScan(scan, kind, None, name) for name, kind, scan in closeups]
     rest, t = cached(cache / f"rest_shape_{args.closeups}.npz", lambda: fuse_rest_shape(scans, model, config, body_registration=body_reg))
@@ -152,7 +152,7 @@ def run_subject(world, subject, model, args) -> dict:
         truth_v = truth_of(model, item.load_truth(), rest=False)
         plain, t1 = cached(cache / f"{item.id}_plain.npz",
                            lambda: register_scan(_world_scan(item), model, landmarks=landmarks(item)))
-        prior, t2 = cached(cache / f"{item.id}_rest_prior_{args.closeups}.npz",
+        prior, t2 = cached(cache / f"{item.id}_rest_prior{args.rest_prior:g}_{args.closeups}.npz",
                            lambda: register_posed(_world_scan(item), model, rest, landmarks=landmarks(item), config=config))
         v = lambda r: r["vertices"] if isinstance(r, dict) else r.vertices  # noqa: E731
         out["posed_vertex_mm"][item.id] = {"without_prior": region_errors(model, v(plain), truth_v, False),
@@ -179,13 +179,13 @@ def main(argv=None) -> int:
     p.add_argument("--cache", type=Path, default=Path("out/bench_fusion"))
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = p.parse_args(argv)
-    model = ghum_dr.load(args.model)
+    model = ghum_dr.load(f"{ghum_dr.model_drjit.model_family(args.model)}-artist")  # fusion deforms the artist template
     world = World.open(args.world)
     path = args.out / "register_fusion.json"
     result = json.loads(path.read_text()) if path.is_file() else {}
     result.update({"benchmark": "register_fusion", "world": str(args.world), "machine": platform.processor() or platform.machine(),
                    "command": "benchmarks/bench_register_fusion.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])})
-    entries = result.setdefault(f"{model.name}_{args.closeups}_closeups", {})
+    entries = result.setdefault(f"{model.family}_{args.closeups}_closeups_rest_prior{args.rest_prior:g}", {})
     for subject in args.subjects:
         entries[f"s{subject:03d}"] = run_subject(world, subject, model, args)
         args.out.mkdir(parents=True, exist_ok=True)

@@ -1195,14 +1195,16 @@ MODEL_NAMES = ("ghum", "ghuml")
 def model_family(name: str) -> str:
     """The topology family of a model name: "ghum-trained" -> "ghum", "ghuml-artist" -> "ghuml"."""
     return str(name).lower().split("-")[0]
+
+
 # Every loadable name -> its asset file stem in ghum_dr/assets/. "ghum"/"ghuml" are the
-# default models, still the artist ones (docs/training.md, "Default model", says what
-# blocks the switch); "-artist" is the untrained template (MakeHuman's rig and PCA spaces),
+# default models, the trained ones (docs/training.md, "Default model"); "-artist" is the
+# untrained template (MakeHuman's rig and PCA spaces),
 # which registration deforms and training starts from; "-trained" the end-to-end learned
 # model (ghum_dr.train; VAE shape/expression spaces, PSD, learned skinning and joint
 # regressor) and "-trained-pca" its linear variant.
 MODEL_FILES = {
-    "ghum": "ghum", "ghuml": "ghuml", "ghum-artist": "ghum", "ghuml-artist": "ghuml",
+    "ghum": "trained_ghum", "ghuml": "trained_ghuml", "ghum-artist": "ghum", "ghuml-artist": "ghuml",
     "ghum-trained": "trained_ghum", "ghuml-trained": "trained_ghuml",
     "ghum-trained-pca": "trained_ghum_pca", "ghuml-trained-pca": "trained_ghuml_pca",
 }

@@ -303,30 +303,38 @@ def test_save_writes_every_output(ghum, mono_case, tmp_path):
 
 # ----------------------------------------------------------------------------- recovery
 @pytest.fixture(scope="module")
-def mono_fit(ghum):
-    p = true_params(ghum)
-    targets, out = synthetic_targets(ghum, p, ring_cameras(1, 128))
-    return p, out, fit(ghum, targets, FitConfig(progress=False))
+def mono_fit(ghum_artist):
+    """The fitting engine's monocular regression case: one fixed draw on the artist model.
+
+    One view does not fix depth against body size, so the unaligned error of one draw says
+    more about the draw than about the model: over 8 draws per model (``benchmarks/
+    bench_fit.py``, ``fit_recovery.json``) the artist and the trained GHUM have the same
+    mean translation-aligned error, but this draw is 17 mm unaligned on the artist and
+    140 mm on the trained model (its truth is a tall body that the fit shrinks and brings
+    closer). The thresholds below are this draw's, so the case stays on the artist model."""
+    p = true_params(ghum_artist)
+    targets, out = synthetic_targets(ghum_artist, p, ring_cameras(1, 128))
+    return p, out, fit(ghum_artist, targets, FitConfig(progress=False))
 
 
 @pytest.mark.slow
-def test_monocular_recovery_pose(ghum, mono_fit):
+def test_monocular_recovery_pose(ghum_artist, mono_fit):
     p, out, result = mono_fit
-    raw, aligned = joint_errors_mm(ghum, result, out)
+    raw, aligned = joint_errors_mm(ghum_artist, result, out)
     print(f"monocular: mean body joint error {raw:.1f} mm (translation-aligned {aligned:.1f} mm), "
           f"init {result.init}, {result.timings['total']:.0f} s")
     assert raw <= 30.0
 
 
 @pytest.mark.slow
-def test_monocular_recovery_silhouette_and_shape(ghum, mono_fit):
+def test_monocular_recovery_silhouette_and_shape(ghum_artist, mono_fit):
     p, out, result = mono_fit
     assert result.iou[0] >= 0.95
-    fitted, mean = shape_errors_mm(ghum, result, p)
+    fitted, mean = shape_errors_mm(ghum_artist, result, p)
     print(f"monocular: IoU {result.iou[0]:.3f}; shape error {fitted:.1f} mm (mean shape {mean:.1f})")
     assert fitted < mean
     assert result.keypoint_error_px[0][KP_SET]["mean"] < 1.5
-    assert not ghum.limit_violations(result.params)
+    assert not ghum_artist.limit_violations(result.params)
 
 
 @pytest.mark.slow

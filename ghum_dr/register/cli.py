@@ -196,7 +196,7 @@ def _run_world(args, model) -> int:
         start = time.perf_counter()
         s = item.load_scan()
         truth = item.load_truth()
-        truth_vertices = truth.ghum_vertices if model.name == "ghum" else truth.ghuml_vertices
+        truth_vertices = truth.ghum_vertices if model.family == "ghum" else truth.ghuml_vertices
         scan = Scan(s.points, s.normals, s.colors, s.faces)
         landmarks = detect_landmarks(scan, args, model, args.out / item.id, item.kind, item.scan_path)
         reg = register_scan(scan, model, kind=item.kind, landmarks=landmarks)

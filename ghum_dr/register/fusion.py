@@ -404,7 +404,7 @@ def register_subject(world, subject: int, model, config: FusionConfig | None = N
         if out is not None:
             truth = item.load_truth()
             save_registration(out / item.id, reg, model, item.load_scan().points,
-                              truth.ghum_vertices if model.name == "ghum" else truth.ghuml_vertices,
+                              truth.ghum_vertices if model.family == "ghum" else truth.ghuml_vertices,
                               extra={"item": item.id, "subject": subject, "kind": item.kind,
                                      "pose_kind": item.pose_kind, "rest_prior": config.rest_prior,
                                      "fused_from": sorted(rest.poses)})
