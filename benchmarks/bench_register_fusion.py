@@ -175,10 +175,14 @@ def main(argv=None) -> int:
                    help="neutral: re-scans of the neutral body's true head and hands; world: the world's "
                         "close-ups; none: the body scan alone (constraints and rounds, no close-ups)")
     p.add_argument("--posed", type=int, default=2, help="posed bodies per subject")
-    p.add_argument("--rest-prior", type=float, default=1.0)
+    p.add_argument("--rest-prior", type=float, default=None, help="default: FusionConfig().rest_prior")
     p.add_argument("--cache", type=Path, default=Path("out/bench_fusion"))
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = p.parse_args(argv)
+    if args.rest_prior is None:
+        from ghum_dr.register.fusion import FusionConfig
+
+        args.rest_prior = FusionConfig().rest_prior
     model = ghum_dr.load(f"{ghum_dr.model_drjit.model_family(args.model)}-artist")  # fusion deforms the artist template
     world = World.open(args.world)
     path = args.out / "register_fusion.json"

@@ -163,6 +163,26 @@ class _Structure:
         """Rows of the PSD output layer the kernels read: r, or H when not factorised."""
         return self.psd_rank or self.psd_hidden
 
+    @property
+    def latent_width(self) -> int:
+        """Lanes per batch row of the front's last kernel: the decoders' outputs and the PSD
+        projection are padded to one width W, so they share one kernel launch (0: none)."""
+        outs = [w[-1] for w in (self.shape_layers, self.expression_layers) if w]
+        return max(outs + ([self.psd_rank] if self.psd_rank else []), default=0)
+
+    @property
+    def shape_stride(self) -> int:
+        """Row stride of the shape latents: W when decoded inside, else n_shape (beta_b)."""
+        return self.latent_width if self.shape_layers else self.n_shape
+
+    @property
+    def expression_stride(self) -> int:
+        return self.latent_width if self.expression_layers else self.n_expression
+
+    @property
+    def psd_stride(self) -> int:
+        return self.latent_width if self.psd_rank else self.psd_hidden
+
 
 def forward_arrays(s: _Structure, batch: int, model: dict, theta, translation, beta_b, beta_f,
                    correctives=None, regress_from_vertices: bool = False):
@@ -190,39 +210,69 @@ def forward_arrays(s: _Structure, batch: int, model: dict, theta, translation, b
 @dataclasses.dataclass
 class _Front:
     """What :func:`_learned_front` computes: the latents (beta_b', beta_f') of the linear
-    bases, the PSD latents (B*r or None), and the pre-activations the VJP reads:
-    ``decoder_pre[prefix]`` one (B*n_l) array per decoder layer, ``psd_pre`` the (B*H)
-    hidden pre-activations of the 4 PSD groups."""
+    bases (rows of ``s.shape_stride`` / ``s.expression_stride`` lanes), the PSD latents
+    (rows of ``s.psd_stride``, or None), and the pre-activations the VJP reads:
+    ``decoder_pre[prefix]`` one array per decoder layer (the last one padded like the
+    latents), ``psd_pre`` the (B*4*H) hidden pre-activations of the 4 PSD groups."""
 
     latents: tuple
     psd: Float | None
     decoder_pre: dict
-    psd_pre: list
+    psd_pre: Float | None
 
 
 def _front_state(s: _Structure, front: _Front) -> dict:
     """The arrays of ``front`` a frozen primal returns for its VJP: only those it computed
     (a frozen function must not return its inputs, here the latents of linear spaces)."""
-    state = {"decoder_pre": front.decoder_pre, "psd_pre": front.psd_pre}
+    state = {"decoder_pre": front.decoder_pre}
     for key, latent, layers in zip(_DECODERS, front.latents, (s.shape_layers, s.expression_layers)):
         if layers:
             state[key] = latent
     if front.psd is not None:
-        state["psd"] = front.psd
+        state["psd"], state["psd_pre"] = front.psd, front.psd_pre
     return state
 
 
 def _front_from_state(state: dict, beta_b, beta_f) -> _Front:
     """The inverse of :func:`_front_state`, given the primal's beta inputs."""
     latents = (state.get("shape_decoder", beta_b), state.get("expression_decoder", beta_f))
-    return _Front(latents, state.get("psd"), state["decoder_pre"], state["psd_pre"])
+    return _Front(latents, state.get("psd"), state["decoder_pre"], state.get("psd_pre"))
 
 
 def _learned_front(s: _Structure, batch: int, model: dict, theta, beta_b, beta_f) -> _Front:
-    """The learned layers in front of the linear model (pass-through for the artist)."""
-    latents, decoder_pre = _decode_latents(s, batch, model, beta_b, beta_f)
-    psd, psd_pre = _psd_latents(s, batch, model, theta) if s.psd_hidden else (None, [])
-    return _Front(latents, psd, decoder_pre, psd_pre)
+    """The learned layers in front of the linear model (pass-through for the artist).
+
+    One kernel launch per stage: stage l evaluates layer l of both VAE decoders
+    (:class:`LatentMLP`; equal widths share a kernel), stage 0 also the PSD's group
+    pre-activations (B*4H lanes: with H = 32 the decoders' width, so the same kernel), and
+    the last stage the decoders' output layers and the PSD projection, padded to one width.
+    """
+    x = dict(zip(_DECODERS, (beta_b, beta_f)))
+    pre = {prefix: [] for prefix in _DECODERS}
+    widths = _decoder_widths(s)
+    stages = max([len(w) - 1 for w in widths.values()] + [2 if s.psd_hidden else 0])
+    psd_pre = psd = None
+    for l in range(stages):
+        pending = []
+        for prefix, w in widths.items():
+            if l < len(w) - 1:
+                last = l == len(w) - 2
+                z, x[prefix] = _dense_prelu(x[prefix], model[f"{prefix}_w{l}"], model[f"{prefix}_b{l}"],
+                                            model[f"{prefix}_a{l}"], batch, w[l], w[l + 1],
+                                            lanes=s.latent_width if last else w[l + 1])
+                pre[prefix].append(z)
+                if last:  # zero latents stay the mean body (GhumModel._fold_decoder_offsets)
+                    o = dr.arange(UInt32, batch * s.latent_width) % s.latent_width
+                    x[prefix] = x[prefix] - dr.gather(Float, model[f"{prefix}_offset"], o, o < w[-1])
+                pending += [x[prefix], z]
+        if s.psd_hidden and l == 0:
+            psd_pre = _psd_preactivations(s, batch, model, theta)
+            pending.append(psd_pre)
+        if s.psd_hidden and l == stages - 1:
+            psd = _psd_latents(s, batch, model, psd_pre)
+            pending.append(psd)
+        dr.eval(*pending)
+    return _Front((x["shape_decoder"], x["expression_decoder"]), psd, pre, psd_pre)
 
 
 def _posed(s: _Structure, batch: int, model: dict, theta, translation, latents, psd, correctives,
@@ -238,39 +288,52 @@ def _posed(s: _Structure, batch: int, model: dict, theta, translation, latents, 
     return _skin(s, batch, model, latents, transforms, correctives, rest, psd), joints
 
 
-def _dense(x: Float, weight: Float, batch: int, n_in: int, n_out: int, bias: Float | None = None) -> Float:
+def _uniform(lane: UInt32, value: int) -> UInt32:
+    """``value`` in every lane, as an expression of a lane index: a gather at a literal
+    index first reads that element back (one Memcpy per gather, replayed by frozen
+    functions)."""
+    return lane * 0 + value
+
+
+def _dense(x: Float, weight: Float, batch: int, n_in: int, n_out: int, bias: Float | None = None,
+           lanes: int | None = None) -> Float:
     """x W (+ b) on flat arrays: x (B*n_in), W (n_in*n_out) row-major, b (n_out); one lane per
-    output, the n_in products unrolled."""
-    i = dr.arange(UInt32, batch * n_out)
-    b, o = i // n_out, i % n_out
-    value = Float(0.0) if bias is None else dr.gather(Float, bias, o, mode=DIRECT)
+    output, the n_in products unrolled. ``lanes`` >= n_out pads every row (extra lanes 0)."""
+    lanes = lanes or n_out
+    i = dr.arange(UInt32, batch * lanes)
+    b, o = i // lanes, i % lanes
+    valid = o < n_out
+    value = Float(0.0) if bias is None else dr.gather(Float, bias, o, valid, mode=DIRECT)
     for k in range(n_in):
         value = dr.fma(dr.gather(Float, x, b * n_in + k, mode=SMALL),
-                       dr.gather(Float, weight, k * n_out + o, mode=DIRECT), value)
+                       dr.gather(Float, weight, k * n_out + o, valid, mode=DIRECT), value)
     return value
 
 
 def _dense_prelu(x: Float, weight: Float, bias: Float, slope: Float, batch: int, n_in: int,
-                 n_out: int) -> tuple[Float, Float]:
+                 n_out: int, lanes: int | None = None) -> tuple[Float, Float]:
     """One decoder layer: (z, PReLU(z)) with z = x W + b (see :func:`_dense`; slopes (n_out))."""
-    z = _dense(x, weight, batch, n_in, n_out, bias)
-    o = dr.arange(UInt32, batch * n_out) % n_out
-    return z, dr.maximum(z, 0) + dr.gather(Float, slope, o, mode=DIRECT) * dr.minimum(z, 0)
+    z = _dense(x, weight, batch, n_in, n_out, bias, lanes)
+    lanes = lanes or n_out
+    o = dr.arange(UInt32, batch * lanes) % lanes
+    return z, dr.maximum(z, 0) + dr.gather(Float, slope, o, o < n_out, mode=DIRECT) * dr.minimum(z, 0)
 
 
 def _dense_prelu_vjp(grad: Float, z: Float, weight: Float, slope: Float, batch: int, n_in: int,
-                     n_out: int) -> Float:
-    """The input gradient (B*n_in) of :func:`_dense_prelu` from its output gradient (B*n_out):
-    W (PReLU'(z) * grad), one lane per input and the n_out products unrolled -- gathers
-    only, where reverse-mode AD would scatter-add every product onto the few inputs."""
+                     n_out: int, lanes: int | None = None) -> Float:
+    """The input gradient (B*n_in) of :func:`_dense_prelu` from its output gradient (rows of
+    ``lanes`` >= n_out, like z): W (PReLU'(z) * grad), one lane per input and the n_out
+    products unrolled -- gathers only, where reverse-mode AD would scatter-add every
+    product onto the few inputs."""
+    lanes = lanes or n_out
     i = dr.arange(UInt32, batch * n_in)
     b, k = i // n_in, i % n_in
     value = Float(0.0)
     for o in range(n_out):
-        row = b * n_out + o
+        row = b * lanes + o
         pre = dr.gather(Float, z, row, mode=DIRECT)
         g = dr.gather(Float, grad, row, mode=DIRECT)
-        g = dr.select(pre > 0, g, g * dr.gather(Float, slope, UInt32(o), mode=DIRECT))
+        g = dr.select(pre > 0, g, g * dr.gather(Float, slope, _uniform(k, o), mode=DIRECT))
         value = dr.fma(g, dr.gather(Float, weight, k * n_out + o, mode=DIRECT), value)
     return value
 
@@ -282,26 +345,6 @@ def _decoder_widths(s: _Structure) -> dict:
     return {"shape_decoder": s.shape_layers, "expression_decoder": s.expression_layers}
 
 
-def _decode_latents(s: _Structure, batch: int, model: dict, beta_b, beta_f):
-    """The VAE decoders' hidden layers (:class:`LatentMLP`): beta -> g(beta) - g(0), the
-    latents of the linear bases, and every layer's pre-activation. Both decoders advance
-    together, so their equal-width layers share a kernel. Linear spaces pass through."""
-    x = dict(zip(_DECODERS, (beta_b, beta_f)))
-    pre = {prefix: [] for prefix in _DECODERS}
-    widths = _decoder_widths(s)
-    for l in range(max(len(w) for w in widths.values()) - 1):
-        for prefix, w in widths.items():
-            if l < len(w) - 1:
-                z, x[prefix] = _dense_prelu(x[prefix], model[f"{prefix}_w{l}"], model[f"{prefix}_b{l}"],
-                                            model[f"{prefix}_a{l}"], batch, w[l], w[l + 1])
-                pre[prefix].append(z)
-                if l == len(w) - 2:  # zero latents stay the mean body (GhumModel._fold_decoder_offsets)
-                    x[prefix] = x[prefix] - dr.gather(Float, model[f"{prefix}_offset"],
-                                                      dr.arange(UInt32, batch * w[-1]) % w[-1])
-        dr.eval(*x.values(), *(p[-1] for p in pre.values() if p))
-    return (x["shape_decoder"], x["expression_decoder"]), pre
-
-
 def _decoders_vjp(s: _Structure, batch: int, model: dict, pre: dict, grads: tuple) -> tuple:
     """(beta_b, beta_f) gradients from the gradients of the decoded latents, layer by layer
     backwards (:func:`_dense_prelu_vjp`); linear spaces pass through."""
@@ -311,7 +354,8 @@ def _decoders_vjp(s: _Structure, batch: int, model: dict, pre: dict, grads: tupl
         for prefix, w in widths.items():
             if l < len(w) - 1 and g[prefix] is not None:
                 g[prefix] = _dense_prelu_vjp(g[prefix], pre[prefix][l], model[f"{prefix}_w{l}"],
-                                             model[f"{prefix}_a{l}"], batch, w[l], w[l + 1])
+                                             model[f"{prefix}_a{l}"], batch, w[l], w[l + 1],
+                                             s.latent_width if l == len(w) - 2 else None)
         dr.eval(*(v for v in g.values() if v is not None))
     return g["shape_decoder"], g["expression_decoder"]
 
@@ -333,18 +377,16 @@ def _rotation_features(theta: Float, dof_index: UInt32, batch: int, n_joints: in
     return value
 
 
-def _psd_latents(s: _Structure, batch: int, model: dict, theta: Float) -> tuple[Float, list]:
-    """(B*r) latents of the PSD output layer: the (B*H) hidden units of
-    :class:`PoseSpaceDeformation` (rest response subtracted; one lane per (row, unit)
-    computes the joints' rotation features and sums its 4 groups' masked products, all
-    unrolled), times its projection (H, r)
-    when the output layer is factorised. Also returns the 4 groups' (B*H) pre-activations."""
-    n = s.psd_hidden
-    i = dr.arange(UInt32, batch * n)
-    b, k = i // n, i % n
-    bias = dr.gather(Float, model["psd_hidden_bias"], k, mode=DIRECT)
-    groups = [bias] * len(PSD_GROUPS)
-    for j in range(s.n_joints):  # every lane recomputes the features: no kernel in front
+def _psd_preactivations(s: _Structure, batch: int, model: dict, theta: Float) -> Float:
+    """(B*4*H) pre-activations of :class:`PoseSpaceDeformation`'s hidden units, per group:
+    pre[b, g, k] = bias_k + sum over group g's joints of feature . W[:, k]. One lane per
+    (row, group, unit) computes the joints' rotation features itself (no kernel in front)
+    and keeps its group's products; the masks are static, everything unrolled."""
+    n, n_groups = s.psd_hidden, len(PSD_GROUPS)
+    i = dr.arange(UInt32, batch * n_groups * n)
+    b, group, k = i // (n_groups * n), (i // n) % n_groups, i % n
+    value = dr.gather(Float, model["psd_hidden_bias"], k, mode=DIRECT)
+    for j in range(s.n_joints):
         rotation = None
         for axis in range(3):
             dof = s.psd_angles[3 * j + axis]
@@ -353,17 +395,40 @@ def _psd_latents(s: _Structure, batch: int, model: dict, theta: Float) -> tuple[
                 rotation = step if rotation is None else rotation @ step
         if rotation is None:
             continue
-        g = s.psd_groups[j]
+        mine = group == s.psd_groups[j]
         for e in range(9):
             feature = rotation[e // 3][e % 3] - (1.0 if e % 4 == 0 else 0.0)
-            groups[g] = dr.fma(feature, dr.gather(Float, model["psd_hidden_weight"], (9 * j + e) * n + k,
-                                                  mode=DIRECT), groups[g])
-    hidden = sum(dr.maximum(h, 0) for h in groups) - len(groups) * dr.maximum(bias, 0)
-    dr.eval(hidden, *groups)
-    if s.psd_rank:
-        hidden = _dense(hidden, model["psd_projection"], batch, n, s.psd_rank)
-        dr.eval(hidden)  # read by every vertex
-    return hidden, groups
+            weight = dr.gather(Float, model["psd_hidden_weight"], (9 * j + e) * n + k, mine, mode=DIRECT)
+            value = dr.fma(feature, weight, value)
+    return value
+
+
+def _psd_hidden(s: _Structure, model: dict, pre: Float, b: UInt32, k) -> Float:
+    """Hidden unit k of batch row b: sum_g ReLU(pre[b, g, k]) - 4 ReLU(bias_k), the rest
+    response subtracted so that D(0) = 0."""
+    n, n_groups = s.psd_hidden, len(PSD_GROUPS)
+    bias = dr.gather(Float, model["psd_hidden_bias"], k, mode=DIRECT)
+    value = -n_groups * dr.maximum(bias, 0)
+    for g in range(n_groups):
+        value += dr.maximum(dr.gather(Float, pre, (b * n_groups + g) * n + k, mode=SMALL), 0)
+    return value
+
+
+def _psd_latents(s: _Structure, batch: int, model: dict, pre: Float) -> Float:
+    """The PSD output layer's latents from the group pre-activations: the hidden units times
+    the projection (H, r) when factorised (rows of ``s.psd_stride`` lanes, padded to the
+    decoders' output width), else the (B*H) hidden units themselves."""
+    n = s.psd_hidden
+    i = dr.arange(UInt32, batch * s.psd_stride)
+    b, o = i // s.psd_stride, i % s.psd_stride
+    if not s.psd_rank:
+        return _psd_hidden(s, model, pre, b, o)
+    valid = o < s.psd_rank
+    value = Float(0.0)
+    for k in range(n):
+        value = dr.fma(_psd_hidden(s, model, pre, b, _uniform(o, k)),
+                       dr.gather(Float, model["psd_projection"], k * s.psd_rank + o, valid, mode=DIRECT), value)
+    return value
 
 
 def _axis_rotation_derivative(axis: int, angle: Float) -> Matrix3f:
@@ -377,9 +442,9 @@ def _axis_rotation_derivative(axis: int, angle: Float) -> Matrix3f:
     return Matrix3f(-s, -c, zero, c, -s, zero, zero, zero, zero)
 
 
-def _psd_vjp(s: _Structure, batch: int, model: dict, theta: Float, group_pre: list, grad: Float) -> Float:
-    """The theta gradient (B*n_dofs) of :func:`_psd_latents` from its latents' gradient
-    (B*r): one lane per (row, angle) takes the hidden units' gradient (projection
+def _psd_vjp(s: _Structure, batch: int, model: dict, theta: Float, pre: Float, grad: Float) -> Float:
+    """The theta gradient (B*n_dofs) of the PSD latents from their gradient (rows of
+    ``s.psd_stride``): one lane per (row, angle) takes the hidden units' gradient (projection
     transposed, ReLU mask of its joint's group), the 9 features' gradient (its joint's rows
     of the hidden layer) and the rotation's derivative -- gathers only, no atomics."""
     n, rank = s.psd_hidden, s.psd_rank
@@ -393,14 +458,12 @@ def _psd_vjp(s: _Structure, batch: int, model: dict, theta: Float, group_pre: li
         if rank:
             g = Float(0.0)
             for r in range(rank):
-                g = dr.fma(dr.gather(Float, grad, b * rank + r, mode=DIRECT),
-                           dr.gather(Float, model["psd_projection"], UInt32(k * rank + r), mode=DIRECT), g)
+                g = dr.fma(dr.gather(Float, grad, b * s.psd_stride + r, mode=DIRECT),
+                           dr.gather(Float, model["psd_projection"], _uniform(d, k * rank + r), mode=DIRECT), g)
         else:
-            g = dr.gather(Float, grad, b * n + k, mode=DIRECT)
-        pre = Float(0.0)
-        for index, values in enumerate(group_pre):
-            pre = dr.select(group == index, dr.gather(Float, values, b * n + k, mode=DIRECT), pre)
-        unit.append(dr.select(pre > 0, g, 0.0))
+            g = dr.gather(Float, grad, b * s.psd_stride + k, mode=DIRECT)
+        mine = dr.gather(Float, pre, (b * len(PSD_GROUPS) + group) * n + k, mode=DIRECT)
+        unit.append(dr.select(mine > 0, g, 0.0))
     angles = []
     for axis in range(3):
         dof = dr.gather(UInt32, model["dof_index"], j * 3 + axis)
@@ -421,17 +484,23 @@ def _psd_vjp(s: _Structure, batch: int, model: dict, theta: Float, group_pre: li
     return value
 
 
+def _rows(flat: Float, batch: int, stride: int, width: int) -> TensorXf:
+    """(batch, width) TensorXf of the first ``width`` lanes of every ``stride``-lane row."""
+    rows = TensorXf(flat, (batch, stride))
+    return rows if stride == width else rows[:, :width]
+
+
 def _rest_by_gemm(s: _Structure, batch: int, model: dict, latents, psd=None):
     """Large batches: the rest shape (B*3V) and face offsets (B*3Vf) as two GEMMs (three
     with the PSD's latents (B*r) times its output layer (r, 3V))."""
     beta_b, beta_f = latents
-    shape = dr.matmul(TensorXf(beta_b, (batch, s.n_shape)),
+    shape = dr.matmul(_rows(beta_b, batch, s.shape_stride, s.n_shape),
                       TensorXf(model["shape_basis"], (s.n_shape, 3 * s.n_vertices)))
-    face = dr.matmul(TensorXf(beta_f, (batch, s.n_expression)),
+    face = dr.matmul(_rows(beta_f, batch, s.expression_stride, s.n_expression),
                      TensorXf(model["expression_basis"], (s.n_expression, 3 * s.n_face)))
     rest = shape + TensorXf(model["mean"], (1, 3 * s.n_vertices))
     if psd is not None:
-        rest = rest + dr.matmul(TensorXf(psd, (batch, s.psd_latents)),
+        rest = rest + dr.matmul(_rows(psd, batch, s.psd_stride, s.psd_latents),
                                 TensorXf(model["psd_output"], (s.psd_latents, 3 * s.n_vertices)))
     dr.eval(rest, face)
     return rest.array, face.array
@@ -453,14 +522,14 @@ def _rest_points(s: _Structure, model: dict, latents, b: UInt32, v: UInt32, psd=
         i = 3 * v + c
         value = dr.gather(Float, model["mean"], i, mode=DIRECT)
         for k in range(s.n_shape):
-            value = dr.fma(dr.gather(Float, beta_b, b * s.n_shape + k, mode=LATENT),
+            value = dr.fma(dr.gather(Float, beta_b, b * s.shape_stride + k, mode=LATENT),
                            dr.gather(Float, model["shape_basis"], k * 3 * s.n_vertices + i, mode=DIRECT), value)
         for k in range(s.n_expression):
-            value = dr.fma(dr.gather(Float, beta_f, b * s.n_expression + k, in_face, mode=LATENT),
+            value = dr.fma(dr.gather(Float, beta_f, b * s.expression_stride + k, in_face, mode=LATENT),
                            dr.gather(Float, model["expression_basis"], k * 3 * s.n_face + 3 * slot + c,
                                      in_face, mode=DIRECT), value)
         for k in range(s.psd_latents if psd is not None else 0):
-            value = dr.fma(dr.gather(Float, psd, b * s.psd_latents + k, mode=LATENT),
+            value = dr.fma(dr.gather(Float, psd, b * s.psd_stride + k, mode=LATENT),
                            dr.gather(Float, model["psd_output"], k * 3 * s.n_vertices + i, mode=DIRECT), value)
         coords.append(value)
     return Array3f(*coords)
@@ -474,10 +543,10 @@ def _linear_joints(s: _Structure, batch: int, model: dict, latents) -> Float:
     b, r = i // width, i % width
     value = dr.gather(Float, model["joint_mean"], r)
     for k in range(s.n_shape):
-        value = dr.fma(dr.gather(Float, beta_b, b * s.n_shape + k, mode=LATENT),
+        value = dr.fma(dr.gather(Float, beta_b, b * s.shape_stride + k, mode=LATENT),
                        dr.gather(Float, model["joint_shape"], k * width + r), value)
     for k in range(s.n_expression):
-        value = dr.fma(dr.gather(Float, beta_f, b * s.n_expression + k, mode=LATENT),
+        value = dr.fma(dr.gather(Float, beta_f, b * s.expression_stride + k, mode=LATENT),
                        dr.gather(Float, model["joint_expression"], k * width + r), value)
     return value
 
