@@ -156,7 +156,7 @@ class _Structure:
     psd_hidden: int = 0            # PSD hidden units H (0: no PSD inside the kernels)
     psd_rank: int = 0              # rank r of a factorised PSD output layer (0: not factorised)
     psd_groups: tuple = ()         # PSD group (index into PSD_GROUPS) of every joint
-    psd_angles: tuple = ()         # theta index of every joint's x/y/z angle (-1: not free)
+    psd_angles: tuple = ()         # theta index of every joint's x/y/z angle (n_dofs: not free)
 
     @property
     def psd_latents(self) -> int:
@@ -390,7 +390,7 @@ def _psd_preactivations(s: _Structure, batch: int, model: dict, theta: Float) ->
         rotation = None
         for axis in range(3):
             dof = s.psd_angles[3 * j + axis]
-            if dof >= 0:
+            if dof < s.n_dofs:
                 step = _axis_rotation(axis, dr.gather(Float, theta, b * s.n_dofs + dof, mode=DIRECT))
                 rotation = step if rotation is None else rotation @ step
         if rotation is None:
@@ -1122,17 +1122,11 @@ class GhumModel:
             self.structure, shape_layers=widths.get("shape_decoder", ()),
             expression_layers=widths.get("expression_decoder", ()),
             psd_hidden=0 if psd is None else int(psd.hidden_weight.shape[1]), psd_groups=groups,
-            psd_angles=() if psd is None else tuple(int(x) for x in self._psd_angles()),
+            psd_angles=() if psd is None else tuple(int(x) for x in self.static["dof_index"].numpy()),
             psd_rank=0 if psd is None or psd.projection is None else int(psd.projection.shape[1]))
         dr.make_opaque(*arrays.values())  # evaluated inputs: a rebuilt dict replays the same recording
         self._kernel_cache = (variables, (structure, arrays), sources)  # sources: keeps the indices taken
         return structure, arrays
-
-    def _psd_angles(self) -> np.ndarray:
-        """(J*3) theta index of every joint's x/y/z angle, -1 where the axis is not free."""
-        angles = np.full((self.skeleton.n_joints, 3), -1)
-        angles[self.skeleton.dof_joint, self.skeleton.dof_axis] = np.arange(self.skeleton.n_dofs)
-        return angles.ravel()
 
     def _runner(self, batch: int, structure: _Structure | None = None, external_correctives: bool = False) -> _Runner:
         """The frozen functions for ``batch`` (default structure: the linear kernels only)."""
