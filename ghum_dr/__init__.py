@@ -8,9 +8,11 @@ Quick start::
     out = model(params)                      # posed vertices, joints, faces
 """
 from ghum_dr import backend  # noqa: F401  (selects libLLVM and the Mitsuba variant first)
+from ghum_dr.backend import deterministic
 from ghum_dr.kinematics import load_skeleton
 from ghum_dr.model_drjit import GhumModel, Output, Params, ParamsError, available_models, load
 
 __version__ = "0.1.0"
 
-__all__ = ["GhumModel", "Output", "Params", "ParamsError", "available_models", "load", "load_skeleton"]
+__all__ = ["GhumModel", "Output", "Params", "ParamsError", "available_models", "deterministic", "load",
+           "load_skeleton"]

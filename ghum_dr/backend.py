@@ -14,6 +14,7 @@ Environment variables honoured:
 """
 from __future__ import annotations
 
+import contextlib
 import glob
 import os
 import re
@@ -102,6 +103,23 @@ def set_variant(variant: str | None = None) -> str:
 def variant() -> str:
     """The active variant, selecting the default one on first use."""
     return _variant or set_variant()
+
+
+@contextlib.contextmanager
+def deterministic():
+    """Run Dr.Jit's kernels on one thread inside the block, for bit-reproducible results.
+
+    With more threads, float scatter-add reductions (the gradient of every gather) sum in a
+    different order on each run, and an optimisation amplifies those last bits: the same
+    monocular fit differs by tens of millimetres from run to run. One thread costs little
+    for small kernels (a keypoint-only fit: 9.7 vs 8.9 s) and up to 2x for renders.
+    Usage: ``with ghum_dr.deterministic(): result = fit(model, targets)``."""
+    previous = dr.thread_count()
+    dr.set_thread_count(1)
+    try:
+        yield
+    finally:
+        dr.set_thread_count(previous)
 
 
 def array_namespace():

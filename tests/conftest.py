@@ -78,3 +78,11 @@ def rest_params(model, batch=1):
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def one_thread():
+    """Bit-reproducible Dr.Jit runs (``ghum_dr.deterministic``): float scatter reductions are
+    order-dependent with 2 threads, and optimisations amplify that noise."""
+    with ghum_dr.deterministic():
+        yield

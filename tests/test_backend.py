@@ -37,3 +37,30 @@ def test_cuda_without_gpu():
     with pytest.raises(backend.BackendError, match="CUDA"):
         backend.set_variant("cuda_ad_rgb")
     assert backend.variant() == "llvm_ad_rgb"
+
+
+def test_deterministic_runs_on_one_thread_and_restores(any_model):
+    """Inside ``ghum_dr.deterministic()`` Dr.Jit runs on one thread, so the same batch-64
+    forward + backward (scatter-add reductions in every gradient) is bit-identical; the
+    thread count comes back afterwards, also after an error."""
+    import drjit as dr
+    import numpy as np
+
+    import ghum_dr
+
+    before = dr.thread_count()
+    p = any_model.sample(64, seed=4, pose_scale=0.3)
+
+    def gradient():
+        q = p.to_drjit(requires_grad=True)
+        dr.backward(dr.sum(any_model(q).vertices.array * dr.arange(type(q.theta.array), 3 * 64 * any_model.n_vertices)))
+        return dr.grad(q.theta).numpy().copy()
+
+    with ghum_dr.deterministic():
+        assert dr.thread_count() == 1
+        first, second = gradient(), gradient()
+    assert np.array_equal(first, second)
+    assert dr.thread_count() == before
+    with pytest.raises(RuntimeError), ghum_dr.deterministic():
+        raise RuntimeError("inside")
+    assert dr.thread_count() == before

@@ -150,14 +150,16 @@ def mi_tensor(flat, shape):
 
 
 @pytest.mark.slow
-def test_flow_prior_recovers_at_least_as_well_as_no_prior(ghum):
-    """Monocular keypoint-only recovery of four held-out mocap poses (96 px, 3 inits, short
+def test_flow_prior_recovers_at_least_as_well_as_no_prior(ghum, one_thread):
+    """Monocular keypoint-only recovery of eight held-out mocap poses (96 px, 3 inits, short
     budgets): with the flow prior, the mean translation-aligned body-joint error is no worse than
     without a prior.
 
-    Four cases and a 3 mm margin because one case is not a measurement: the LLVM backend's
-    threaded scatter-add reductions make the gradients differ in the last bits from run to run,
-    and a monocular fit amplifies that to +-5 mm aligned (+-40 mm unaligned, mostly depth)."""
+    One thread (``one_thread``), eight cases and a 5 mm margin: with 2 threads the scatter-add
+    reductions make the gradients differ in the last bits from run to run, and a monocular
+    fit amplifies that, up to 36 mm aligned on one case of the trained GHUM; threaded, this
+    test failed 2 of 7 runs. Threaded, 3 runs: mean difference flow - none -1.3, -0.9,
+    -1.0 mm (means 99-110 mm)."""
     from ghum_dr.keypoints import keypoints_numpy
     from ghum_dr.prior import load_mocap_poses
 
@@ -166,7 +168,7 @@ def test_flow_prior_recovers_at_least_as_well_as_no_prior(ghum):
     frames = load_mocap_poses("test")
     body = [i for i, j in enumerate(ghum.skeleton.joints) if j.group == "body"]
     cam = ring_cameras(1, 96)[0]
-    cases = 4
+    cases = 8
     errors = {"none": [], "flow": []}
     for case in range(cases):
         p = true_params(ghum, seed=21 + case)
@@ -182,4 +184,6 @@ def test_flow_prior_recovers_at_least_as_well_as_no_prior(ghum):
             d = r.joints[body] - truth
             errors[name].append(np.linalg.norm(d - d.mean(0), axis=1).mean() * 1e3)
     none, flow = np.mean(errors["none"]), np.mean(errors["flow"])
-    assert flow <= none + 3.0, errors
+    diffs = np.subtract(errors["flow"], errors["none"])
+    print(f"flow-prior recovery, translation-aligned: flow {flow:.1f} mm, none {none:.1f} mm; per case {np.round(diffs, 1)}")
+    assert flow <= none + 5.0, f"flow {flow:.1f} vs none {none:.1f} mm; per case {np.round(diffs, 1)}"

@@ -58,17 +58,6 @@ def test_bcd_recovers_a_planted_pose_corrective(ghuml, dataset, planted):
     assert np.abs(learned - truth).mean() < 0.5 * np.abs(truth).mean()
 
 
-@pytest.fixture
-def one_thread():
-    """Float atomics (scatter reductions) are order-dependent with 2 threads; Adam can
-    amplify that noise on entries whose gradient is ~0. One thread makes runs repeatable."""
-    import drjit as dr
-    threads = dr.thread_count()
-    dr.set_thread_count(1)
-    yield
-    dr.set_thread_count(threads)
-
-
 def test_resume_equals_uninterrupted(ghuml, dataset, tmp_path, one_thread):
     whole = _bcd(ghuml, dataset, train_skinning=True, train_regressor=True)
     whole.run(2, progress=False)
