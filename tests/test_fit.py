@@ -314,7 +314,8 @@ def mono_fit(ghum_artist):
     closer). The thresholds below are this draw's, so the case stays on the artist model."""
     p = true_params(ghum_artist)
     targets, out = synthetic_targets(ghum_artist, p, ring_cameras(1, 128))
-    return p, out, fit(ghum_artist, targets, FitConfig(progress=False))
+    with ghum_dr.deterministic():  # one case: bit-reproducible, not a draw of threading noise
+        return p, out, fit(ghum_artist, targets, FitConfig(progress=False))
 
 
 @pytest.mark.slow
@@ -338,7 +339,7 @@ def test_monocular_recovery_silhouette_and_shape(ghum_artist, mono_fit):
 
 
 @pytest.mark.slow
-def test_four_view_recovery(ghum):
+def test_four_view_recovery(ghum, one_thread):
     p = true_params(ghum)
     targets, out = synthetic_targets(ghum, p, ring_cameras(4, 96))
     result = fit(ghum, targets, FitConfig(progress=False, render_size=64))
