@@ -349,7 +349,10 @@ def main(argv=None) -> int:
     report["seconds"] = time.perf_counter() - t0
     report["loadavg_end"] = load_avg()
 
-    final, tmp = atomic_path(os.path.join(args.out, "fit_speed.json"))
+    path = os.path.join(args.out, "fit_speed.json")
+    if os.path.isfile(path):  # keep the sections this run skipped
+        report = {**json.loads(open(path).read()), **report}
+    final, tmp = atomic_path(path)
     tmp.write_text(json.dumps(report, indent=1, default=float))
     print(f"wrote {commit(tmp, final)} in {report['seconds']:.0f} s")
     return 0
