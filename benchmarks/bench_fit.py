@@ -273,7 +273,6 @@ def bench_recovery(names, seeds, path) -> dict:
 
     import ghum_dr
     from ghum_dr.fit import FitConfig, fit
-    from ghum_dr.io import atomic_path, commit
 
     rows = json.loads(open(path).read())["rows"] if os.path.isfile(path) else []
     done = {(r["model"], r["seed"]) for r in rows}
@@ -286,9 +285,7 @@ def bench_recovery(names, seeds, path) -> dict:
         rows.append(row)
         print(f"  {name} seed {seed}: {row['joint_error_mm']:.1f} mm "
               f"(aligned {row['joint_error_translation_aligned_mm']:.1f}), IoU {row['iou'][0]:.3f}")
-        final, tmp = atomic_path(path)
-        tmp.write_text(json.dumps({"rows": rows}, indent=1, default=float))
-        commit(tmp, final)
+        _write_json(path, {"rows": rows})
     summary = {}
     for name in names:
         mine = [r for r in rows if r["model"] == name and r["seed"] in seeds]
@@ -299,7 +296,17 @@ def bench_recovery(names, seeds, path) -> dict:
         summary[name]["cases"] = len(mine)
         print(f"  {name}: mean {summary[name]['joint_error_mm']:.1f} mm, aligned "
               f"{summary[name]['joint_error_translation_aligned_mm']:.1f} mm over {len(mine)} cases")
-    return {"seeds": list(seeds), "summary": summary, "rows": rows}
+    result = {"seeds": list(seeds), "summary": summary, "rows": rows}
+    _write_json(path, result)
+    return result
+
+
+def _write_json(path, value) -> str:
+    from ghum_dr.io import atomic_path, commit
+
+    final, tmp = atomic_path(path)
+    tmp.write_text(json.dumps(value, indent=1, default=float))
+    return commit(tmp, final)
 
 
 def main(argv=None) -> int:
@@ -318,7 +325,6 @@ def main(argv=None) -> int:
     import mitsuba as mi
 
     import ghum_dr
-    from ghum_dr.io import atomic_path, commit
 
     model = ghum_dr.load(args.model)
     report = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
@@ -337,12 +343,8 @@ def main(argv=None) -> int:
     if "recovery" not in args.skip:
         print("monocular recovery, artist vs trained")
         os.makedirs(args.out, exist_ok=True)
-        recovery = bench_recovery(args.recovery_models, args.recovery_seeds,
-                                  os.path.join(args.out, "fit_recovery.json"))
-        report["recovery"] = recovery["summary"]
-        final, tmp = atomic_path(os.path.join(args.out, "fit_recovery.json"))
-        tmp.write_text(json.dumps(recovery, indent=1, default=float))
-        commit(tmp, final)
+        report["recovery"] = bench_recovery(args.recovery_models, args.recovery_seeds,
+                                            os.path.join(args.out, "fit_recovery.json"))["summary"]
     if "optimizers" not in args.skip:
         print("L-BFGS-B vs Adam per stage (same starts)")
         report["optimizers"] = bench_optimizers(model)
@@ -352,9 +354,7 @@ def main(argv=None) -> int:
     path = os.path.join(args.out, "fit_speed.json")
     if os.path.isfile(path):  # keep the sections this run skipped
         report = {**json.loads(open(path).read()), **report}
-    final, tmp = atomic_path(path)
-    tmp.write_text(json.dumps(report, indent=1, default=float))
-    print(f"wrote {commit(tmp, final)} in {report['seconds']:.0f} s")
+    print(f"wrote {_write_json(path, report)} in {report['seconds']:.0f} s")
     return 0
 
 
