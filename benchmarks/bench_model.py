@@ -784,12 +784,11 @@ def interleaved_speedup(model_a, model_b, batch, repeats, warmup) -> dict:
                       "grad": [to_tensor_params(p, requires_grad=True) for p in pool],
                       "t": {"forward_numpy": [], "forward_tensor": [], "fwd_bwd_tensor": []}})
     for i in range(warmup + repeats):
-        for side in sides:
-            for key, fn, x in (("forward_numpy", side["forward"], side["numpy"][i]),
-                               ("forward_tensor", side["forward"], side["tensor"][i]),
-                               ("fwd_bwd_tensor", side["fb"], side["grad"][i])):
+        for key, fn, data in (("forward_numpy", "forward", "numpy"), ("forward_tensor", "forward", "tensor"),
+                              ("fwd_bwd_tensor", "fb", "grad")):
+            for side in sides:  # a pair back to back, each after the same kind of call
                 t = time.perf_counter()
-                fn(x)
+                side[fn](side[data][i])
                 if i >= warmup:
                     side["t"][key].append(time.perf_counter() - t)
     out = {}

@@ -45,6 +45,8 @@ SMALL = DIRECT
 # From this batch size on, the rest shape is two GEMMs instead of per-vertex gathers
 # (measured: gathers win at batch 1, where GEMM launches dominate; GEMMs win at 64).
 GEMM_MIN_BATCH = 8
+# numpy inputs of at most this many values are copied, not mapped (see _aligned_float).
+LIST_COPY_MAX = 2048
 # Model arrays a user may train (gradients flow to them when grad-enabled).
 TRAINABLE = ("mean", "shape_basis", "expression_basis", "regressor_values", "skin_weights")
 REGRESSOR_INPUTS = {"mean", "shape_basis", "expression_basis", "regressor_values"}
@@ -157,6 +159,17 @@ class _Structure:
     psd_rank: int = 0              # rank r of a factorised PSD output layer (0: not factorised)
     psd_groups: tuple = ()         # PSD group (index into PSD_GROUPS) of every joint
     psd_angles: tuple = ()         # theta index of every joint's x/y/z angle (n_dofs: not free)
+    psd_chunks: tuple = ()         # joints of each PSD chunk (<= PSD_CHUNK joints of one group)
+    learned_layout: tuple = ()     # (name, offset) of every small learned array in model["learned"]
+
+    def learned(self, model: dict, name: str) -> "_Slice":
+        """The learned array ``name`` inside the packed buffer ``model["learned"]``."""
+        return _Slice(model["learned"], dict(self.learned_layout)[name])
+
+    @property
+    def psd_chunk_groups(self) -> tuple:
+        """PSD group of every chunk."""
+        return tuple(self.psd_groups[chunk[0]] for chunk in self.psd_chunks)
 
     @property
     def psd_latents(self) -> int:
@@ -182,6 +195,19 @@ class _Structure:
     @property
     def psd_stride(self) -> int:
         return self.latent_width if self.psd_rank else self.psd_hidden
+
+
+@dataclasses.dataclass(frozen=True)
+class _Slice:
+    """One small learned array (a decoder layer's weights, the PSD's hidden layer) at
+    ``offset`` in a packed buffer: the learned front's ~25 arrays are one frozen input, not
+    25 (the replay traverses every input: measured ~0.6 us per array)."""
+
+    buffer: Float
+    offset: int
+
+    def gather(self, index: UInt32, active=True) -> Float:
+        return dr.gather(Float, self.buffer, index + self.offset, active, mode=DIRECT)
 
 
 def forward_arrays(s: _Structure, batch: int, model: dict, theta, translation, beta_b, beta_f,
@@ -213,7 +239,7 @@ class _Front:
     bases (rows of ``s.shape_stride`` / ``s.expression_stride`` lanes), the PSD latents
     (rows of ``s.psd_stride``, or None), and the pre-activations the VJP reads:
     ``decoder_pre[prefix]`` one array per decoder layer (the last one padded like the
-    latents), ``psd_pre`` the (B*4*H) hidden pre-activations of the 4 PSD groups."""
+    latents), ``psd_pre`` the (B*C*H) hidden pre-activations of the C PSD chunks."""
 
     latents: tuple
     psd: Float | None
@@ -242,10 +268,10 @@ def _front_from_state(state: dict, beta_b, beta_f) -> _Front:
 def _learned_front(s: _Structure, batch: int, model: dict, theta, beta_b, beta_f) -> _Front:
     """The learned layers in front of the linear model (pass-through for the artist).
 
-    One kernel launch per stage: stage l evaluates layer l of both VAE decoders
-    (:class:`LatentMLP`; equal widths share a kernel), stage 0 also the PSD's group
-    pre-activations (B*4H lanes: with H = 32 the decoders' width, so the same kernel), and
-    the last stage the decoders' output layers and the PSD projection, padded to one width.
+    One dr.eval per stage: stage l evaluates layer l of both VAE decoders
+    (:class:`LatentMLP`; equal widths share a kernel), stage 0 also the PSD's chunk
+    pre-activations (B*C*H lanes, a kernel of its own), and the last stage the decoders'
+    output layers and the PSD projection, padded to one width (one kernel).
     """
     x = dict(zip(_DECODERS, (beta_b, beta_f)))
     pre = {prefix: [] for prefix in _DECODERS}
@@ -257,13 +283,12 @@ def _learned_front(s: _Structure, batch: int, model: dict, theta, beta_b, beta_f
         for prefix, w in widths.items():
             if l < len(w) - 1:
                 last = l == len(w) - 2
-                z, x[prefix] = _dense_prelu(x[prefix], model[f"{prefix}_w{l}"], model[f"{prefix}_b{l}"],
-                                            model[f"{prefix}_a{l}"], batch, w[l], w[l + 1],
-                                            lanes=s.latent_width if last else w[l + 1])
+                z, x[prefix] = _dense_prelu(x[prefix], *(s.learned(model, f"{prefix}_{p}{l}") for p in "wba"),
+                                            batch, w[l], w[l + 1], lanes=s.latent_width if last else w[l + 1])
                 pre[prefix].append(z)
                 if last:  # zero latents stay the mean body (GhumModel._fold_decoder_offsets)
                     o = dr.arange(UInt32, batch * s.latent_width) % s.latent_width
-                    x[prefix] = x[prefix] - dr.gather(Float, model[f"{prefix}_offset"], o, o < w[-1])
+                    x[prefix] = x[prefix] - s.learned(model, f"{prefix}_offset").gather(o, o < w[-1])
                 pending += [x[prefix], z]
         if s.psd_hidden and l == 0:
             psd_pre = _psd_preactivations(s, batch, model, theta)
@@ -295,7 +320,7 @@ def _uniform(lane: UInt32, value: int) -> UInt32:
     return lane * 0 + value
 
 
-def _dense(x: Float, weight: Float, batch: int, n_in: int, n_out: int, bias: Float | None = None,
+def _dense(x: Float, weight: _Slice, batch: int, n_in: int, n_out: int, bias: _Slice | None = None,
            lanes: int | None = None) -> Float:
     """x W (+ b) on flat arrays: x (B*n_in), W (n_in*n_out) row-major, b (n_out); one lane per
     output, the n_in products unrolled. ``lanes`` >= n_out pads every row (extra lanes 0)."""
@@ -303,23 +328,22 @@ def _dense(x: Float, weight: Float, batch: int, n_in: int, n_out: int, bias: Flo
     i = dr.arange(UInt32, batch * lanes)
     b, o = i // lanes, i % lanes
     valid = o < n_out
-    value = Float(0.0) if bias is None else dr.gather(Float, bias, o, valid, mode=DIRECT)
+    value = Float(0.0) if bias is None else bias.gather(o, valid)
     for k in range(n_in):
-        value = dr.fma(dr.gather(Float, x, b * n_in + k, mode=SMALL),
-                       dr.gather(Float, weight, k * n_out + o, valid, mode=DIRECT), value)
+        value = dr.fma(dr.gather(Float, x, b * n_in + k, mode=SMALL), weight.gather(k * n_out + o, valid), value)
     return value
 
 
-def _dense_prelu(x: Float, weight: Float, bias: Float, slope: Float, batch: int, n_in: int,
+def _dense_prelu(x: Float, weight: _Slice, bias: _Slice, slope: _Slice, batch: int, n_in: int,
                  n_out: int, lanes: int | None = None) -> tuple[Float, Float]:
     """One decoder layer: (z, PReLU(z)) with z = x W + b (see :func:`_dense`; slopes (n_out))."""
     z = _dense(x, weight, batch, n_in, n_out, bias, lanes)
     lanes = lanes or n_out
     o = dr.arange(UInt32, batch * lanes) % lanes
-    return z, dr.maximum(z, 0) + dr.gather(Float, slope, o, o < n_out, mode=DIRECT) * dr.minimum(z, 0)
+    return z, dr.maximum(z, 0) + slope.gather(o, o < n_out) * dr.minimum(z, 0)
 
 
-def _dense_prelu_vjp(grad: Float, z: Float, weight: Float, slope: Float, batch: int, n_in: int,
+def _dense_prelu_vjp(grad: Float, z: Float, weight: _Slice, slope: _Slice, batch: int, n_in: int,
                      n_out: int, lanes: int | None = None) -> Float:
     """The input gradient (B*n_in) of :func:`_dense_prelu` from its output gradient (rows of
     ``lanes`` >= n_out, like z): W (PReLU'(z) * grad), one lane per input and the n_out
@@ -333,8 +357,8 @@ def _dense_prelu_vjp(grad: Float, z: Float, weight: Float, slope: Float, batch: 
         row = b * lanes + o
         pre = dr.gather(Float, z, row, mode=DIRECT)
         g = dr.gather(Float, grad, row, mode=DIRECT)
-        g = dr.select(pre > 0, g, g * dr.gather(Float, slope, _uniform(k, o), mode=DIRECT))
-        value = dr.fma(g, dr.gather(Float, weight, k * n_out + o, mode=DIRECT), value)
+        g = dr.select(pre > 0, g, g * slope.gather(_uniform(k, o)))
+        value = dr.fma(g, weight.gather(k * n_out + o), value)
     return value
 
 
@@ -353,8 +377,8 @@ def _decoders_vjp(s: _Structure, batch: int, model: dict, pre: dict, grads: tupl
     for l in reversed(range(max(len(w) for w in widths.values()) - 1)):
         for prefix, w in widths.items():
             if l < len(w) - 1 and g[prefix] is not None:
-                g[prefix] = _dense_prelu_vjp(g[prefix], pre[prefix][l], model[f"{prefix}_w{l}"],
-                                             model[f"{prefix}_a{l}"], batch, w[l], w[l + 1],
+                g[prefix] = _dense_prelu_vjp(g[prefix], pre[prefix][l], s.learned(model, f"{prefix}_w{l}"),
+                                             s.learned(model, f"{prefix}_a{l}"), batch, w[l], w[l + 1],
                                              s.latent_width if l == len(w) - 2 else None)
         dr.eval(*(v for v in g.values() if v is not None))
     return g["shape_decoder"], g["expression_decoder"]
@@ -377,45 +401,67 @@ def _rotation_features(theta: Float, dof_index: UInt32, batch: int, n_joints: in
     return value
 
 
+def _pick(lane_chunk: UInt32, values: list) -> UInt32:
+    """``values[c]`` in the lanes of chunk c: the chunks' static tables as a select chain."""
+    out = _uniform(lane_chunk, values[0])
+    for c, value in enumerate(values[1:], 1):
+        if value != values[0]:
+            out = dr.select(lane_chunk == c, value, out)
+    return out
+
+
 def _psd_preactivations(s: _Structure, batch: int, model: dict, theta: Float) -> Float:
-    """(B*4*H) pre-activations of :class:`PoseSpaceDeformation`'s hidden units, per group:
-    pre[b, g, k] = bias_k + sum over group g's joints of feature . W[:, k]. One lane per
-    (row, group, unit) computes the joints' rotation features itself (no kernel in front)
-    and keeps its group's products; the masks are static, everything unrolled."""
-    n, n_groups = s.psd_hidden, len(PSD_GROUPS)
-    i = dr.arange(UInt32, batch * n_groups * n)
-    b, group, k = i // (n_groups * n), (i // n) % n_groups, i % n
-    value = dr.gather(Float, model["psd_hidden_bias"], k, mode=DIRECT)
-    for j in range(s.n_joints):
-        rotation = None
+    """(B*C*H) partial pre-activations of :class:`PoseSpaceDeformation`'s hidden units, one
+    per (row, chunk, unit): pre[b, c, k] = sum over chunk c's joints of feature . W[:, k]
+    (+ bias_k in a group's first chunk); a group's pre-activation is the sum of its chunks.
+    Chunks of at most ``PSD_CHUNK`` joints of one group balance the lanes' work: each lane
+    computes only its chunk's rotation features (joint and angle indices picked from static
+    tables), not the whole skeleton's."""
+    n, chunks = s.psd_hidden, s.psd_chunks
+    i = dr.arange(UInt32, batch * len(chunks) * n)
+    b, c, k = i // (len(chunks) * n), (i // n) % len(chunks), i % n
+    weights = s.learned(model, "psd_hidden_weight")
+    group_first = [s.psd_chunk_groups.index(g) == ci for ci, g in enumerate(s.psd_chunk_groups)]
+    value = dr.select(_pick(c, [int(f) for f in group_first]) == 1,
+                      s.learned(model, "psd_hidden_bias").gather(k), 0.0)
+    for m in range(max(len(chunk) for chunk in chunks)):
+        joints = [chunk[m] if m < len(chunk) else s.n_joints for chunk in chunks]
+        rotation = dr.identity(Matrix3f)
         for axis in range(3):
-            dof = s.psd_angles[3 * j + axis]
-            if dof < s.n_dofs:
-                step = _axis_rotation(axis, dr.gather(Float, theta, b * s.n_dofs + dof, mode=DIRECT))
-                rotation = step if rotation is None else rotation @ step
-        if rotation is None:
-            continue
-        mine = group == s.psd_groups[j]
+            dofs = [s.psd_angles[3 * j + axis] if j < s.n_joints else s.n_dofs for j in joints]
+            if min(dofs) < s.n_dofs:
+                dof = _pick(c, dofs)
+                angle = dr.gather(Float, theta, b * s.n_dofs + dof, dof < s.n_dofs, mode=DIRECT)
+                rotation = rotation @ _axis_rotation(axis, angle)
+        joint = _pick(c, joints)
         for e in range(9):
             feature = rotation[e // 3][e % 3] - (1.0 if e % 4 == 0 else 0.0)
-            weight = dr.gather(Float, model["psd_hidden_weight"], (9 * j + e) * n + k, mine, mode=DIRECT)
-            value = dr.fma(feature, weight, value)
+            value = dr.fma(feature, weights.gather((9 * joint + e) * n + k, joint < s.n_joints), value)
+    return value
+
+
+def _psd_group_preactivation(s: _Structure, pre: Float, b: UInt32, g: int, k) -> Float:
+    """Group g's pre-activation of hidden unit k in batch rows b: the sum of its chunks."""
+    n, n_chunks = s.psd_hidden, len(s.psd_chunks)
+    value = Float(0.0)
+    for c, group in enumerate(s.psd_chunk_groups):
+        if group == g:
+            value += dr.gather(Float, pre, (b * n_chunks + c) * n + k, mode=SMALL)
     return value
 
 
 def _psd_hidden(s: _Structure, model: dict, pre: Float, b: UInt32, k) -> Float:
     """Hidden unit k of batch row b: sum_g ReLU(pre[b, g, k]) - 4 ReLU(bias_k), the rest
     response subtracted so that D(0) = 0."""
-    n, n_groups = s.psd_hidden, len(PSD_GROUPS)
-    bias = dr.gather(Float, model["psd_hidden_bias"], k, mode=DIRECT)
-    value = -n_groups * dr.maximum(bias, 0)
+    n_groups = len(PSD_GROUPS)
+    value = -n_groups * dr.maximum(s.learned(model, "psd_hidden_bias").gather(k), 0)
     for g in range(n_groups):
-        value += dr.maximum(dr.gather(Float, pre, (b * n_groups + g) * n + k, mode=SMALL), 0)
+        value += dr.maximum(_psd_group_preactivation(s, pre, b, g, k), 0)
     return value
 
 
 def _psd_latents(s: _Structure, batch: int, model: dict, pre: Float) -> Float:
-    """The PSD output layer's latents from the group pre-activations: the hidden units times
+    """The PSD output layer's latents from the chunks' pre-activations: the hidden units times
     the projection (H, r) when factorised (rows of ``s.psd_stride`` lanes, padded to the
     decoders' output width), else the (B*H) hidden units themselves."""
     n = s.psd_hidden
@@ -424,10 +470,11 @@ def _psd_latents(s: _Structure, batch: int, model: dict, pre: Float) -> Float:
     if not s.psd_rank:
         return _psd_hidden(s, model, pre, b, o)
     valid = o < s.psd_rank
+    projection = s.learned(model, "psd_projection")
     value = Float(0.0)
     for k in range(n):
         value = dr.fma(_psd_hidden(s, model, pre, b, _uniform(o, k)),
-                       dr.gather(Float, model["psd_projection"], k * s.psd_rank + o, valid, mode=DIRECT), value)
+                       projection.gather(k * s.psd_rank + o, valid), value)
     return value
 
 
@@ -453,16 +500,20 @@ def _psd_vjp(s: _Structure, batch: int, model: dict, theta: Float, pre: Float, g
     slot = dr.gather(UInt32, model["dof_slot"], d)
     j, own_axis = slot // 3, slot % 3
     group = dr.gather(UInt32, model["psd_joint_group"], j)
+    projection = s.learned(model, "psd_projection") if rank else None
+    weights = s.learned(model, "psd_hidden_weight")
     unit = []
     for k in range(n):
         if rank:
             g = Float(0.0)
             for r in range(rank):
                 g = dr.fma(dr.gather(Float, grad, b * s.psd_stride + r, mode=DIRECT),
-                           dr.gather(Float, model["psd_projection"], _uniform(d, k * rank + r), mode=DIRECT), g)
+                           projection.gather(_uniform(d, k * rank + r)), g)
         else:
             g = dr.gather(Float, grad, b * s.psd_stride + k, mode=DIRECT)
-        mine = dr.gather(Float, pre, (b * len(PSD_GROUPS) + group) * n + k, mode=DIRECT)
+        mine = Float(0.0)
+        for c, chunk_group in enumerate(s.psd_chunk_groups):
+            mine += dr.gather(Float, pre, (b * len(s.psd_chunks) + c) * n + k, group == chunk_group, mode=DIRECT)
         unit.append(dr.select(mine > 0, g, 0.0))
     angles = []
     for axis in range(3):
@@ -478,8 +529,7 @@ def _psd_vjp(s: _Structure, batch: int, model: dict, theta: Float, pre: Float, g
     for e in range(9):
         feature_grad = Float(0.0)
         for k in range(n):
-            weight = dr.gather(Float, model["psd_hidden_weight"], (9 * j + e) * n + k, mode=DIRECT)
-            feature_grad = dr.fma(unit[k], weight, feature_grad)
+            feature_grad = dr.fma(unit[k], weights.gather((9 * j + e) * n + k), feature_grad)
         value = dr.fma(feature_grad, derivative[e // 3][e % 3], value)
     return value
 
@@ -643,12 +693,28 @@ def _skin(s: _Structure, batch: int, model: dict, latents, transforms: Matrix4f,
     return dr.ravel(out)
 
 
+class _Hidden:
+    """Python constants a frozen function's code reads, kept out of its input traversal.
+
+    ``dr.freeze`` traverses the globals and closure variables its function names on every
+    call; a dataclass is traversed field by field, so the trained model's structure (PSD
+    tables, ~400 ints) cost ~0.2 ms per call (measured: a captured tuple of 400 ints
+    0.49 ms, a plain object holding it 6 us). Safe because what a runner hides never
+    changes: structure and batch are its cache key, a VJP's flags the key of its copy."""
+
+    def __init__(self, **values):
+        self.__dict__.update(values)
+
+
 class _Runner:
     """Frozen primal and VJP functions for one model structure and batch size."""
 
     def __init__(self, structure: _Structure, batch: int):
+        hidden = _Hidden(structure=structure, batch=batch)
+
         def primal(model, theta, translation, beta_b, beta_f, correctives=None, regress_from_vertices=False):
             """(vertices, joints, front): the learned front's arrays are kept for the VJP."""
+            structure, batch = hidden.structure, hidden.batch
             front = _learned_front(structure, batch, model, theta, beta_b, beta_f)
             vertices, joints = _posed(structure, batch, model, theta, translation, front.latents, front.psd,
                                       correctives, regress_from_vertices)
@@ -661,6 +727,7 @@ class _Runner:
         def vjp(model, inputs, front, grad_vertices, grad_joints, flags):
             """Reverse mode through the posing stage; the learned front (the primal's, not
             recomputed) is transposed by hand (:func:`_decoders_vjp`, :func:`_psd_vjp`)."""
+            structure, batch = hidden.structure, hidden.batch
             model_flags, input_flags = flags  # fixed per frozen copy (see _vjp_for)
             model = dict(model)
             for key in model_flags:
@@ -699,8 +766,8 @@ class _Runner:
         combination: a frozen function replayed with other Python-side flags would return
         the recorded (wrong) set of gradients."""
         if flags not in self._vjps:
-            source = self._vjp_source
-            self._vjps[flags] = dr.freeze(lambda m, i, f, gv, gj: source(m, i, f, gv, gj, flags))
+            hidden = _Hidden(source=self._vjp_source, flags=flags)
+            self._vjps[flags] = dr.freeze(lambda m, i, f, gv, gj: hidden.source(m, i, f, gv, gj, hidden.flags))
         return self._vjps[flags](model, inputs, front, grad_vertices, grad_joints)
 
 
@@ -788,6 +855,7 @@ class LatentMLP:
 
 
 PSD_GROUPS = ("face", "body", "hand_l", "hand_r")  # the paper's head, body and hand masks
+PSD_CHUNK = 16  # joints per lane of the kernels' PSD pre-activations (see _psd_preactivations)
 
 
 class PoseSpaceDeformation:
@@ -1096,34 +1164,42 @@ class GhumModel:
             return self._kernel_cache[1]
         inside = {k: parts[k] for k in sources if k != "psd"}
         psd = parts["psd"] if "psd" in sources else None
-        arrays, widths = {}, {}
+        small, arrays, widths = {}, {}, {}  # small: packed into one buffer (see _Slice)
         for key, decoder in inside.items():
             widths[key] = (int(decoder.weights[0].shape[0]), *(int(w.shape[1]) for w in decoder.weights))
             latent = self.n_shape if key == "shape_decoder" else self.n_expression
             if widths[key][0] != latent or widths[key][-1] != latent:
                 raise ValueError(f"{key} maps {widths[key][0]} -> {widths[key][-1]} latents; expected {latent} -> {latent}.")
-            arrays.update({k: _float(v.ravel()) for k, v in decoder.arrays(key).items()})
+            small.update(decoder.arrays(key))
             slot = 2 if key == "shape_decoder" else 3
-            offset = self._latent_offsets[slot].numpy() if slot in self._latent_offsets else np.zeros(widths[key][-1])
-            arrays[f"{key}_offset"] = _float(offset)
-        groups = ()
+            small[f"{key}_offset"] = (self._latent_offsets[slot].numpy() if slot in self._latent_offsets
+                                      else np.zeros(widths[key][-1]))
+        groups = chunks = ()
         if psd is not None:
             if tuple(psd.hidden_weight.shape)[0] != 9 * self.skeleton.n_joints:
                 raise ValueError(f"pose_correctives has {psd.hidden_weight.shape[0]} pose features; "
                                  f"expected 9 x {self.skeleton.n_joints} joints.")
             groups = tuple(PSD_GROUPS.index(j.group) for j in self.skeleton.joints)
+            chunks = _psd_chunks(groups)
             arrays["psd_joint_group"] = UInt32(np.array(groups, np.uint32))
-            arrays["psd_hidden_weight"] = _float(psd.hidden_weight.numpy())
-            arrays["psd_hidden_bias"] = _float(psd.hidden_bias.numpy())
             arrays["psd_output"] = _float(psd.output_weight.numpy())
+            small["psd_hidden_weight"] = psd.hidden_weight.numpy()
+            small["psd_hidden_bias"] = psd.hidden_bias.numpy()
             if psd.projection is not None:
-                arrays["psd_projection"] = _float(psd.projection.numpy())
+                small["psd_projection"] = psd.projection.numpy()
+        layout, offset = [], 0
+        for name, value in small.items():
+            layout.append((name, offset))
+            offset += np.size(value)
+        if small:
+            arrays["learned"] = _float(np.concatenate([np.ravel(v) for v in small.values()]))
         structure = dataclasses.replace(
             self.structure, shape_layers=widths.get("shape_decoder", ()),
             expression_layers=widths.get("expression_decoder", ()),
             psd_hidden=0 if psd is None else int(psd.hidden_weight.shape[1]), psd_groups=groups,
             psd_angles=() if psd is None else tuple(int(x) for x in self.static["dof_index"].numpy()),
-            psd_rank=0 if psd is None or psd.projection is None else int(psd.projection.shape[1]))
+            psd_rank=0 if psd is None or psd.projection is None else int(psd.projection.shape[1]),
+            psd_chunks=chunks, learned_layout=tuple(layout))
         dr.make_opaque(*arrays.values())  # evaluated inputs: a rebuilt dict replays the same recording
         self._kernel_cache = (variables, (structure, arrays), sources)  # sources: keeps the indices taken
         return structure, arrays
@@ -1177,6 +1253,17 @@ class GhumModel:
         return write_mesh(path, vertices, self.quads if quads else self.faces)
 
 
+def _psd_chunks(groups: tuple) -> tuple:
+    """The PSD's joints split into chunks of at most ``PSD_CHUNK`` joints of one group, as
+    even as possible (GHUM: body 28 -> 14 + 14, hands 15 each, face 5)."""
+    chunks = []
+    for g in sorted(set(groups)):
+        joints = [j for j, group in enumerate(groups) if group == g]
+        parts = -(-len(joints) // PSD_CHUNK)
+        chunks += [tuple(int(j) for j in part) for part in np.array_split(joints, parts)]
+    return tuple(chunks)
+
+
 def _skeleton_arrays(skeleton: Skeleton, frames: np.ndarray) -> dict:
     """Index arrays for the vectorised forward kinematics.
 
@@ -1210,9 +1297,15 @@ def _opaque(flat: Float) -> Float:
 
 
 def _aligned_float(array) -> Float:
-    """numpy -> Float through a 64-byte aligned float32 buffer: the alignment of input
-    buffers is part of a frozen function's key, so unaligned inputs re-record it."""
+    """numpy -> Float in aligned memory: the alignment of input buffers is part of a frozen
+    function's key, so unaligned inputs re-record it. Small arrays (a few rows of params)
+    are copied through a Python list into Dr.Jit's own memory: a Float mapping numpy memory
+    costs a host callback in the kernel queue when it is released (measured ~30 us at
+    batch 1, more than the forward's PSD kernel). Larger ones map a 64-byte aligned
+    float32 buffer (the list would cost more: ~100 us for 8k values)."""
     a = np.asarray(array, np.float32).ravel()
+    if a.size <= LIST_COPY_MAX:
+        return Float(a.tolist())
     buffer = np.empty(a.size + 16, np.float32)
     start = (-buffer.ctypes.data % 64) // 4
     out = buffer[start:start + a.size]

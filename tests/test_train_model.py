@@ -259,6 +259,40 @@ def test_learned_model_replays_one_recording(learned):
     assert [f.n_recordings for f in runner._vjps.values()] == [1]
 
 
+def test_frozen_functions_capture_no_traversed_python_state(learned):
+    """dr.freeze traverses the globals and closure variables its function names on every
+    call, tuples and dataclasses element by element: the runner hides the trained
+    structure (hundreds of ints of PSD tables) and the VJP flags in a plain object."""
+    import dataclasses
+    import inspect
+
+    learned(learned.sample(3, seed=0))
+    dr.backward(dr.sum(learned(learned.sample(3, seed=0).to_drjit(requires_grad=True)).vertices.array))
+    runner = learned._runner(3, learned._kernel_parts()[0])
+    assert len(runner._vjps) == 1
+    for frozen in (runner.primal, *runner._vjps.values()):
+        captured = inspect.getclosurevars(frozen.f)
+        for name, value in {**captured.nonlocals, **captured.globals}.items():
+            traversed = isinstance(value, (tuple, list, dict)) or dataclasses.is_dataclass(value)
+            assert not traversed, f"{frozen.f.__name__} captures {name} ({type(value).__name__})"
+
+
+def test_psd_chunks_split_every_group_evenly():
+    """The kernels' PSD chunks (GHUM's skeleton): every joint once, each chunk inside one
+    group and at most PSD_CHUNK joints, a group's chunks as even as possible."""
+    from ghum_dr.model_drjit import PSD_CHUNK, PSD_GROUPS, _psd_chunks
+    skeleton = ghum_dr.load("ghum-artist").skeleton
+    groups = tuple(PSD_GROUPS.index(j.group) for j in skeleton.joints)
+    chunks = _psd_chunks(groups)
+    assert sorted(j for chunk in chunks for j in chunk) == list(range(skeleton.n_joints))
+    assert all(len({groups[j] for j in chunk}) == 1 and len(chunk) <= PSD_CHUNK for chunk in chunks)
+    sizes = {}
+    for chunk in chunks:
+        sizes.setdefault(groups[chunk[0]], []).append(len(chunk))
+    assert sorted(sizes[PSD_GROUPS.index("body")]) == [14, 14]
+    assert all(max(s) - min(s) <= 1 for s in sizes.values())
+
+
 @pytest.mark.parametrize("name", ["ghuml-trained", "ghum-trained"])
 def test_shipped_trained_models_rest_and_translation(name):
     """The shipped trained models: zero parameters give ``rest_vertices`` / ``rest_joints``
