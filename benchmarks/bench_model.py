@@ -911,11 +911,12 @@ def trained_comparison(ghum_dr, results, args) -> dict:
     """Trained models (``ghum_dr.train``) against the artist ones and GHUML-trained against
     GHUM-trained, interleaved like :func:`interleaved_speedup`, for every pair whose both
     models were measured. Values: time(a) / time(b) and both sides' medians and minima."""
-    measured = {n for n, m in results["models"].items() if m.get("status") == "ok"}
+    files = ghum_dr.model_drjit.MODEL_FILES  # "ghum" and "ghum-trained" are one asset
+    measured = {files.get(n, n): n for n, m in results["models"].items() if m.get("status") == "ok"}
     pairs = [(f"{n}-trained", f"{n}-artist") for n in ("ghum", "ghuml")] + [("ghum-trained", "ghuml-trained")]
     out = {}
     for a, b in pairs:
-        if not {a, b} <= measured:
+        if not {files[a], files[b]} <= set(measured):
             continue
         ma, mb = ghum_dr.load(a), ghum_dr.load(b)
         for batch in args.batches:
