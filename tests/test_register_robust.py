@@ -82,3 +82,47 @@ def test_scan_landmarks_round_trip(tmp_path):
     assert back.n_renders == 18 and back.n_detected == 4
     np.testing.assert_array_equal(back.sets["mediapipe_pose"]["points"], pts)
     assert list(back.sets["mediapipe_pose"]["kinds"]) == ["joint", "surface"]
+
+
+def test_hand_restart_curls_a_fist_the_stage_2_fit_left_straight(ghuml_artist):
+    """A body scan whose left hand is a fist and right hand relaxed, with the stage-2 pose
+    right except for straight fingers (what articulated ICP leaves when no hand landmarks
+    are found): the finger restarts bring the hands to the truth; a hand whose finger joints
+    were detected is left as it is."""
+    import trimesh
+
+    from ghum_dr.register.register import _restart_hands
+    from ghum_dr.world.poses import gesture_pose
+
+    sk = ghuml_artist.skeleton
+    theta = gesture_pose("fist", "l", skeleton=sk)
+    theta = gesture_pose("relaxed", "r", theta=theta, skeleton=sk)
+    theta = np.clip(theta, *ghuml_artist.joint_limits)
+    translation = np.array([0.0, 0.9, 0.0])
+    rest = np.asarray(ghuml_artist.rest_vertices, np.float64)
+    config = RegisterConfig(sample_points=8000)
+    mesh = trimesh.Trimesh(rest, ghuml_artist.faces, process=False)
+    prob0 = _Problem(ghuml_artist, prepare_scan(Scan(rest, mesh.vertex_normals))[0], "body", None, config)
+    truth = prob0.art.pose(rest, theta, translation).vertices
+    mesh = trimesh.Trimesh(truth, ghuml_artist.faces, process=False)
+    points, face = trimesh.sample.sample_surface(mesh, 60000, seed=1)
+    prob = _Problem(ghuml_artist, prepare_scan(Scan(points, mesh.face_normals[face]))[0], "body", None, config)
+    straight = theta.copy()
+    fingers = {s: sk.group_dofs(f"hand_{s}") for s in "lr"}
+    straight[np.concatenate(list(fingers.values()))] = 0.0
+
+    def hand_error(th, side):
+        mask = ghuml_artist.hand_l_mask if side == "l" else ghuml_artist.hand_r_mask
+        return np.linalg.norm(prob.art.pose(rest, th, translation).vertices[mask] - truth[mask], axis=1).mean()
+
+    history = []
+    restarted = _restart_hands(prob, rest, straight, translation, np.zeros(ghuml_artist.n_shape), history)
+    assert hand_error(straight, "l") > 0.02                      # the straight fist is >2 cm off
+    assert hand_error(restarted, "l") < 0.004, hand_error(restarted, "l")
+    assert hand_error(restarted, "r") < hand_error(straight, "r")
+    assert {h["start"] for h in history} == {"stage 2", "relaxed", "fist"}
+    # the hand detector's landmarks (its finger joints) mark the left hand as placed already
+    finger_joints = sorted(set(sk.dof_joint[fingers["l"]].tolist()))
+    prob.landmarks = Landmarks(joints=[(j, np.zeros(3)) for j in finger_joints])
+    kept = _restart_hands(prob, rest, straight, translation, np.zeros(ghuml_artist.n_shape), [])
+    assert np.array_equal(kept[fingers["l"]], straight[fingers["l"]])

@@ -90,6 +90,8 @@ class RegisterConfig:
     acap_pose_iterations: int = 1     # pose LM iterations after each ACAP round
     cg_rtol: float = 1e-4             # relative residual of the ACAP stage's conjugate-gradient solve
     param_starts: int = 1             # stage-1 starts carried through stage 2 (best kept; 2 measured no better)
+    hand_restart_iterations: int = 6  # finger LM iterations per start of a body scan's hand without
+                                      # hand landmarks (0: no restarts; see _restart_hands)
     closeup_starts: int = 3           # the same for a close-up without landmarks (principal-axis starts)
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
     seed: int = 0
@@ -493,6 +495,10 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     _, theta, translation, beta, prob.landmarks, n_dropped = best
     x0 = rest_of(beta) if rest_prior is None else np.asarray(rest_prior, np.float64)
     timings["param_s"] = time.perf_counter() - t0
+    if kind == "body" and config.hand_restart_iterations > 0:
+        t0 = time.perf_counter()
+        theta = _restart_hands(prob, x0, theta, translation, beta, history)
+        timings["hands_s"] = time.perf_counter() - t0
 
     # Stage 3: free-form ACAP rounds alternated with pose updates
     t0 = time.perf_counter()
@@ -657,7 +663,51 @@ def _landmark_points(prob: _Problem, posed: Posed) -> np.ndarray:
     return np.asarray(pts).reshape(-1, 3)
 
 
-CLOSEUP_HAND_STARTS = ("relaxed", "fist")   # finger poses tried for a hand close-up without landmarks
+CLOSEUP_HAND_STARTS = ("relaxed", "fist")   # finger poses tried for a hand without landmarks
+HAND_LANDMARKS_FROM_POSE = 3  # finger joints a body detector marks per hand (BlazePose: knuckles)
+
+
+def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, history) -> np.ndarray:
+    """Finger angles of a body scan's hands that have no hand landmarks: the stage-2 fingers,
+    or each of :data:`CLOSEUP_HAND_STARTS` refined by finger-only LM (gate annealed 4 cm ->
+    ``gate_end``), whichever has the lowest hand-region truncated Chamfer. Articulated ICP from
+    straight fingers rarely curls them into a fist (the scan's fingers lie beyond the gate, or
+    a curled finger takes its neighbour's place), and MediaPipe often finds no hand in a
+    full-body render. Returns theta (n_dofs,)."""
+    from ghum_dr.world.poses import gesture_pose
+
+    c, skeleton = prob.config, prob.model.skeleton
+    gates = np.geomspace(0.04, c.gate_end, c.hand_restart_iterations)
+    landmark_joints = {e[0] for e in prob.landmarks.joints}
+    for side in "lr":
+        dofs = skeleton.group_dofs(f"hand_{side}")
+        if len(set(skeleton.dof_joint[dofs].tolist()) & landmark_joints) > HAND_LANDMARKS_FROM_POSE:
+            continue  # a hand detector's landmarks: they already place the fingers
+        mask = prob.model.hand_l_mask if side == "l" else prob.model.hand_r_mask
+        scored = []
+        for name in ("stage 2",) + CLOSEUP_HAND_STARTS:
+            fitted = theta
+            if name != "stage 2":  # the stage-2 fingers are converged already: scored as they are
+                start = theta.copy()
+                start[dofs] = np.clip(gesture_pose(name, side, skeleton=skeleton), prob.lower, prob.upper)[dofs]
+                fitted, _, _ = _lm_pose(prob, lambda b: rest, start, translation, beta, dofs,
+                                        c.hand_restart_iterations, lambda it: gates[it], True)
+            score = _region_chamfer(prob, prob.art.pose(rest, fitted, translation), mask, c.gate_end)
+            scored.append((score, name, fitted))
+            history.append({"stage": "hand_restart", "side": side, "start": name, "chamfer": score})
+        theta = min(scored, key=lambda entry: entry[0])[2]
+    return theta
+
+
+def _region_chamfer(prob: _Problem, posed: Posed, mask: np.ndarray, gate: float) -> float:
+    """:func:`_truncated_chamfer` of one template region (a hand): its vertices to the scan,
+    and the scan points within ``gate`` of its bounding box to the whole template."""
+    vertices = posed.vertices[mask]
+    lo, hi = vertices.min(0) - gate, vertices.max(0) + gate
+    near = np.flatnonzero(((prob.scan.points >= lo) & (prob.scan.points <= hi)).all(1))
+    d_rev = np.minimum(prob.scan_tree.query(vertices)[0], gate)
+    d_fwd = np.minimum(cKDTree(posed.vertices).query(prob.scan.points[near])[0], gate) if len(near) else np.zeros(1)
+    return float(np.mean(d_fwd ** 2) + np.mean(d_rev ** 2))
 
 
 def _closeup_hand_poses(prob: _Problem) -> list:
