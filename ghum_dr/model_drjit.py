@@ -166,6 +166,16 @@ class _Structure:
         """The learned array ``name`` inside the packed buffer ``model["learned"]``."""
         return _Slice(model["learned"], dict(self.learned_layout)[name])
 
+    def layer_lanes(self, widths: tuple, l: int) -> int:
+        """Lanes per batch row of decoder layer l's output: the latent width for the last
+        layer, for the first the PSD pre-activations' (chunks x units) when they are wider,
+        so that both share stage 0's kernel (one launch), else the layer's width."""
+        if l == len(widths) - 2:
+            return self.latent_width
+        if l == 0 and self.psd_hidden:
+            return max(widths[1], len(self.psd_chunks) * self.psd_hidden)
+        return widths[l + 1]
+
     @property
     def psd_chunk_groups(self) -> tuple:
         """PSD group of every chunk."""
@@ -268,10 +278,11 @@ def _front_from_state(state: dict, beta_b, beta_f) -> _Front:
 def _learned_front(s: _Structure, batch: int, model: dict, theta, beta_b, beta_f) -> _Front:
     """The learned layers in front of the linear model (pass-through for the artist).
 
-    One dr.eval per stage: stage l evaluates layer l of both VAE decoders
+    One kernel launch per stage: stage l evaluates layer l of both VAE decoders
     (:class:`LatentMLP`; equal widths share a kernel), stage 0 also the PSD's chunk
-    pre-activations (B*C*H lanes, a kernel of its own), and the last stage the decoders'
-    output layers and the PSD projection, padded to one width (one kernel).
+    pre-activations (B*C*H lanes: the decoders' first layer is padded to C*H lanes per row,
+    see :meth:`_Structure.layer_lanes`), and the last stage the decoders' output layers and
+    the PSD projection, padded to one width.
     """
     x = dict(zip(_DECODERS, (beta_b, beta_f)))
     pre = {prefix: [] for prefix in _DECODERS}
@@ -284,7 +295,8 @@ def _learned_front(s: _Structure, batch: int, model: dict, theta, beta_b, beta_f
             if l < len(w) - 1:
                 last = l == len(w) - 2
                 z, x[prefix] = _dense_prelu(x[prefix], *(s.learned(model, f"{prefix}_{p}{l}") for p in "wba"),
-                                            batch, w[l], w[l + 1], lanes=s.latent_width if last else w[l + 1])
+                                            batch, w[l], w[l + 1], lanes=s.layer_lanes(w, l),
+                                            in_lanes=s.layer_lanes(w, l - 1) if l else w[0])
                 pre[prefix].append(z)
                 if last:  # zero latents stay the mean body (GhumModel._fold_decoder_offsets)
                     o = dr.arange(UInt32, batch * s.latent_width) % s.latent_width
@@ -321,42 +333,43 @@ def _uniform(lane: UInt32, value: int) -> UInt32:
 
 
 def _dense(x: Float, weight: _Slice, batch: int, n_in: int, n_out: int, bias: _Slice | None = None,
-           lanes: int | None = None) -> Float:
-    """x W (+ b) on flat arrays: x (B*n_in), W (n_in*n_out) row-major, b (n_out); one lane per
-    output, the n_in products unrolled. ``lanes`` >= n_out pads every row (extra lanes 0)."""
-    lanes = lanes or n_out
+           lanes: int | None = None, in_lanes: int | None = None) -> Float:
+    """x W (+ b) on flat arrays: x (rows of ``in_lanes`` >= n_in, default n_in), W (n_in*n_out)
+    row-major, b (n_out); one lane per output, the n_in products unrolled. ``lanes`` >= n_out
+    pads every output row (extra lanes 0)."""
+    lanes, in_lanes = lanes or n_out, in_lanes or n_in
     i = dr.arange(UInt32, batch * lanes)
     b, o = i // lanes, i % lanes
     valid = o < n_out
     value = Float(0.0) if bias is None else bias.gather(o, valid)
     for k in range(n_in):
-        value = dr.fma(dr.gather(Float, x, b * n_in + k, mode=SMALL), weight.gather(k * n_out + o, valid), value)
+        value = dr.fma(dr.gather(Float, x, b * in_lanes + k, mode=SMALL), weight.gather(k * n_out + o, valid), value)
     return value
 
 
 def _dense_prelu(x: Float, weight: _Slice, bias: _Slice, slope: _Slice, batch: int, n_in: int,
-                 n_out: int, lanes: int | None = None) -> tuple[Float, Float]:
+                 n_out: int, lanes: int | None = None, in_lanes: int | None = None) -> tuple[Float, Float]:
     """One decoder layer: (z, PReLU(z)) with z = x W + b (see :func:`_dense`; slopes (n_out))."""
-    z = _dense(x, weight, batch, n_in, n_out, bias, lanes)
+    z = _dense(x, weight, batch, n_in, n_out, bias, lanes, in_lanes)
     lanes = lanes or n_out
     o = dr.arange(UInt32, batch * lanes) % lanes
     return z, dr.maximum(z, 0) + slope.gather(o, o < n_out) * dr.minimum(z, 0)
 
 
 def _dense_prelu_vjp(grad: Float, z: Float, weight: _Slice, slope: _Slice, batch: int, n_in: int,
-                     n_out: int, lanes: int | None = None) -> Float:
+                     n_out: int, lanes: int | None = None, grad_lanes: int | None = None) -> Float:
     """The input gradient (B*n_in) of :func:`_dense_prelu` from its output gradient (rows of
-    ``lanes`` >= n_out, like z): W (PReLU'(z) * grad), one lane per input and the n_out
-    products unrolled -- gathers only, where reverse-mode AD would scatter-add every
-    product onto the few inputs."""
+    ``grad_lanes`` >= n_out; z in rows of ``lanes``, as the primal padded it): W (PReLU'(z) *
+    grad), one lane per input and the n_out products unrolled -- gathers only, where
+    reverse-mode AD would scatter-add every product onto the few inputs."""
     lanes = lanes or n_out
+    grad_lanes = grad_lanes or lanes
     i = dr.arange(UInt32, batch * n_in)
     b, k = i // n_in, i % n_in
     value = Float(0.0)
     for o in range(n_out):
-        row = b * lanes + o
-        pre = dr.gather(Float, z, row, mode=DIRECT)
-        g = dr.gather(Float, grad, row, mode=DIRECT)
+        pre = dr.gather(Float, z, b * lanes + o, mode=DIRECT)
+        g = dr.gather(Float, grad, b * grad_lanes + o, mode=DIRECT)
         g = dr.select(pre > 0, g, g * slope.gather(_uniform(k, o)))
         value = dr.fma(g, weight.gather(k * n_out + o), value)
     return value
@@ -377,9 +390,10 @@ def _decoders_vjp(s: _Structure, batch: int, model: dict, pre: dict, grads: tupl
     for l in reversed(range(max(len(w) for w in widths.values()) - 1)):
         for prefix, w in widths.items():
             if l < len(w) - 1 and g[prefix] is not None:
+                last = l == len(w) - 2  # the posing stage's gradient has the latents' rows
                 g[prefix] = _dense_prelu_vjp(g[prefix], pre[prefix][l], s.learned(model, f"{prefix}_w{l}"),
                                              s.learned(model, f"{prefix}_a{l}"), batch, w[l], w[l + 1],
-                                             s.latent_width if l == len(w) - 2 else None)
+                                             s.layer_lanes(w, l), s.latent_width if last else w[l + 1])
         dr.eval(*(v for v in g.values() if v is not None))
     return g["shape_decoder"], g["expression_decoder"]
 
@@ -651,8 +665,9 @@ def _forward_kinematics(s: _Structure, batch: int, model: dict, theta, translati
     position = Array3f(world[0][3], world[1][3], world[2][3])
     c = dr.gather(Array3f, centres, i, mode=DIRECT)
     transforms = world @ _affine(dr.identity(Matrix3f), -c)
-    dr.eval(transforms, position)  # one kernel; skinning then gathers from it
-    return transforms, dr.ravel(position)
+    joints = dr.ravel(position)
+    dr.eval(transforms, joints)  # one kernel (the ravel's scatter included); skinning gathers from it
+    return transforms, joints
 
 
 def _transpose(m: Matrix3f) -> Matrix3f:
