@@ -1125,8 +1125,12 @@ class GhumModel:
         if frozen:
             flags = (tuple(k for k, v in self.trainable.items() if dr.grad_enabled(v)),
                      tuple(dr.grad_enabled(x) for x in inputs))
-            vertices, joints = dr.custom(_ForwardOp, *(self.trainable[k] for k in TRAINABLE),
-                                         static, inputs, runner, flags)
+            if flags[0] or any(flags[1]):
+                vertices, joints = dr.custom(_ForwardOp, *(self.trainable[k] for k in TRAINABLE),
+                                             static, inputs, runner, flags)
+            else:  # nothing to differentiate: the custom op's set-up would cost ~10 % of a GHUML call
+                vertices, joints, _ = runner.primal({**self.trainable, **static}, *inputs,
+                                                    regress_from_vertices=False)  # the op's call: one recording
         else:
             model = {**self.trainable, **static}
             regress = any(dr.grad_enabled(self.trainable[k]) for k in REGRESSOR_INPUTS)
