@@ -104,7 +104,8 @@ def cached(path: Path, make):
 
 def run_subject(world, subject, model, args) -> dict:
     from ghum_dr.register import register_scan
-    from ghum_dr.register.fusion import FusionConfig, SubjectScan, _world_scan, fuse_rest_shape, register_posed
+    from ghum_dr.register.fusion import (FusionConfig, SubjectScan, _world_scan, fuse_rest_shape, register_neutral,
+                                         register_posed)
     from ghum_dr.register.landmarks import ScanLandmarks
     from ghum_dr.register.register import Registration
 
@@ -128,8 +129,9 @@ def run_subject(world, subject, model, args) -> dict:
     out = {"subject": subject, "body": body.id, "closeups": [c[0] for c in closeups],
            "closeup_points": [len(c[2].points) for c in closeups], "timings": {}}
 
-    reg_path = cache / f"{body.id}.npz"
-    body_reg, t = cached(reg_path, lambda: register_scan(_world_scan(body), model, landmarks=landmarks(body)))
+    tag = f"pose_prior{config.neutral_pose_prior:g}"  # the neutral registration's prior (cache key)
+    reg_path = cache / f"{body.id}_{tag}.npz"
+    body_reg, t = cached(reg_path, lambda: register_neutral(_world_scan(body), model, landmarks(body), config))
     out["timings"]["body_alone"] = t
     if isinstance(body_reg, dict):   # from the cache: rebuild the fields fusion needs
         body_reg = Registration(body_reg["vertices"], body_reg["rest_vertices"], body_reg["theta"],
@@ -137,7 +139,8 @@ def run_subject(world, subject, model, args) -> dict:
                                 model.family, [], {})
     scans = [SubjectScan(_world_scan(body), "body", landmarks(body), body.id)]
     scans += [SubjectScan(scan, kind, None, name) for name, kind, scan in closeups]
-    rest, t = cached(cache / f"rest_shape_{args.closeups}.npz", lambda: fuse_rest_shape(scans, model, config, body_registration=body_reg))
+    rest, t = cached(cache / f"rest_shape_{args.closeups}_{tag}.npz",
+                     lambda: fuse_rest_shape(scans, model, config, body_registration=body_reg))
     out["timings"]["fusion"] = t
     out["fusion_report"] = rest.report
     truth = body.load_truth()
@@ -152,7 +155,7 @@ def run_subject(world, subject, model, args) -> dict:
         truth_v = truth_of(model, item.load_truth(), rest=False)
         plain, t1 = cached(cache / f"{item.id}_plain.npz",
                            lambda: register_scan(_world_scan(item), model, landmarks=landmarks(item)))
-        prior, t2 = cached(cache / f"{item.id}_rest_prior{args.rest_prior:g}_{args.closeups}.npz",
+        prior, t2 = cached(cache / f"{item.id}_rest_prior{args.rest_prior:g}_{args.closeups}_{tag}.npz",
                            lambda: register_posed(_world_scan(item), model, rest, landmarks=landmarks(item), config=config))
         v = lambda r: r["vertices"] if isinstance(r, dict) else r.vertices  # noqa: E731
         out["posed_vertex_mm"][item.id] = {"without_prior": region_errors(model, v(plain), truth_v, False),
@@ -189,7 +192,9 @@ def main(argv=None) -> int:
     result = json.loads(path.read_text()) if path.is_file() else {}
     result.update({"benchmark": "register_fusion", "world": str(args.world), "machine": platform.processor() or platform.machine(),
                    "command": "benchmarks/bench_register_fusion.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])})
-    entries = result.setdefault(f"{model.family}_{args.closeups}_closeups_rest_prior{args.rest_prior:g}", {})
+    key = (f"{model.family}_{args.closeups}_closeups_rest_prior{args.rest_prior:g}"
+           f"_neutral_pose_prior{FusionConfig().neutral_pose_prior:g}")
+    entries = result.setdefault(key, {})
     for subject in args.subjects:
         entries[f"s{subject:03d}"] = run_subject(world, subject, model, args)
         args.out.mkdir(parents=True, exist_ok=True)

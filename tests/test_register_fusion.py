@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from ghum_dr.register import RegisterConfig, Scan, register_scan
+from ghum_dr.register import RegisterConfig, Registration, Scan, register_scan
 from ghum_dr.register.acap import ACAP, mesh_edges
 from ghum_dr.register.articulation import Articulation
 from ghum_dr.register.fusion import (FusionConfig, FusionError, RestShape, ShapeSystem, SubjectScan, data_block,
@@ -233,6 +233,40 @@ def test_posed_registration_with_rest_prior_beats_without(ghuml_artist, subject)
         assert err(prior, region) < factor * err(plain, region), (region, err(plain, region), err(prior, region))
     with pytest.raises(FusionError, match="rest shape is for"):
         register_posed(scan, m, dataclasses.replace(subject["fused"], model="ghum"), config=config)
+
+
+def test_neutral_scans_register_and_fuse_with_the_neutral_pose_prior(ghuml_artist, monkeypatch):
+    """The neutral body scan is registered, and its pose updated in the fusion, with
+    ``FusionConfig.neutral_pose_prior``, close-ups with ``closeup_pose_prior``."""
+    from ghum_dr.register import fusion
+
+    seen = {}
+
+    def fake_register(scan, model, kind, landmarks, config):
+        seen["register"] = config.pose_prior
+        raise StopIteration
+
+    monkeypatch.setattr(fusion, "register_scan", fake_register)
+    config = FusionConfig(neutral_pose_prior=3e-5, closeup_pose_prior=2e-6)
+    rest = np.asarray(ghuml_artist.rest_vertices, np.float64)
+    scan = Scan(rest + [0, 0.9, 0], trimesh.Trimesh(rest, ghuml_artist.faces, process=False).vertex_normals)
+    with pytest.raises(StopIteration):
+        fuse_rest_shape([SubjectScan(scan, "body")], ghuml_artist, config)
+    assert seen["register"] == 3e-5 and config.register.pose_prior == RegisterConfig().pose_prior
+
+    problems = []
+
+    def spy(model, clean, kind, landmarks, cfg):
+        problems.append((kind, cfg.pose_prior))
+        raise StopIteration
+
+    monkeypatch.setattr(fusion, "_Problem", spy)
+    n = ghuml_artist.n_vertices
+    body = Registration(rest, rest, np.zeros(ghuml_artist.skeleton.n_dofs), np.zeros(3), np.zeros(ghuml_artist.n_shape),
+                        np.tile(np.eye(3), (n, 1, 1)), "ghuml", [], {})
+    with pytest.raises(StopIteration):
+        fuse_rest_shape([SubjectScan(scan, "body")], ghuml_artist, config, body_registration=body)
+    assert problems == [("body", 3e-5)]
 
 
 def test_cli_subject_fusion_flags():

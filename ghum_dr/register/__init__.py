@@ -9,8 +9,8 @@ landmark triangulation of supp. eq. 9; ``registration_metrics`` the Table 1 metr
 1.1), ``register_posed`` / ``register_subject`` posed scans pulled towards it (supp. 1.2).
 """
 from ghum_dr.register.acap import ACAP, mesh_edges
-from ghum_dr.register.fusion import (FusionConfig, RestShape, SubjectScan, fuse_rest_shape, register_posed,
-                                     register_subject)
+from ghum_dr.register.fusion import (FusionConfig, RestShape, SubjectScan, fuse_rest_shape, register_neutral,
+                                     register_posed, register_subject)
 from ghum_dr.register.metrics import region_masks, registration_metrics
 from ghum_dr.register.output import save_registration
 from ghum_dr.register.register import Landmarks, RegisterConfig, Registration, register_scan
@@ -19,5 +19,6 @@ from ghum_dr.register.triangulate import Triangulation, triangulate
 
 __all__ = ["register_scan", "Registration", "RegisterConfig", "Landmarks", "Scan", "ScanError",
            "load_scan", "prepare_scan", "ACAP", "mesh_edges", "triangulate", "Triangulation",
-           "registration_metrics", "region_masks", "save_registration", "fuse_rest_shape", "register_posed",
+           "registration_metrics", "region_masks", "save_registration", "fuse_rest_shape", "register_neutral",
+           "register_posed",
            "register_subject", "FusionConfig", "RestShape", "SubjectScan"]

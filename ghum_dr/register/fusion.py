@@ -71,6 +71,12 @@ class FusionConfig:
     acap_stiffness: tuple = (0.05, 0.02, 0.01)   # s per round (the body registration ends at 0.01)
     bone_weight: float = 1e-3            # w_o of eq. 8
     closeup_pose_prior: float = 1e-6     # p_d on a close-up's non-root angles, per rad^2
+    neutral_pose_prior: float = 1e-5     # the same on the neutral body scan (its registration and
+                                         # the fusion's pose updates): a neutral scan stands in the
+                                         # template's rest pose, and angles no data fixes (eyes, eyelids,
+                                         # scapulae, fingers; up to 23 deg with RegisterConfig's 1e-8)
+                                         # bend the rest shape instead. Small world, 3 subjects, X-bar
+                                         # error 10.6 / 7.6 / 4.7 -> 8.6 / 5.0 / 3.9 mm
     penalty: float = 1.0                 # initial augmented-Lagrangian mu (per m^2)
     al_steps: int = 2                    # shape steps (each followed by a multiplier update) per round
     pose_iterations: int = 2             # LM iterations per scan per round
@@ -218,6 +224,16 @@ def data_block(prob: _Problem, posed, rows, weight: float) -> tuple:
 
 
 # ---------------------------------------------------------------------------------------
+def register_neutral(scan: Scan, model, landmarks: Landmarks | None = None,
+                     config: FusionConfig | None = None) -> Registration:
+    """:func:`register_scan` of a subject's neutral body scan, the start of
+    :func:`fuse_rest_shape`: its angles held near the rest pose
+    (``config.neutral_pose_prior``)."""
+    config = config or FusionConfig()
+    return register_scan(scan, model, kind="body", landmarks=landmarks,
+                         config=dataclasses.replace(config.register, pose_prior=config.neutral_pose_prior))
+
+
 def fuse_rest_shape(scans: list, model, config: FusionConfig | None = None,
                     body_registration: Registration | None = None) -> RestShape:
     """Fuse a subject's neutral scans into one rest shape (supp. 1.1; module docstring).
@@ -232,8 +248,7 @@ def fuse_rest_shape(scans: list, model, config: FusionConfig | None = None,
     scans = _checked(scans)
     body = next(s for s in scans if s.kind == "body")
     if body_registration is None:
-        body_registration = register_scan(body.scan, model, kind="body", landmarks=body.landmarks,
-                                          config=config.register)
+        body_registration = register_neutral(body.scan, model, body.landmarks, config)
     timings = {"body_registration_s": body_registration.report.get("timings", {}).get("total_s")}
     t0 = time.perf_counter()
     skeleton = RestSkeleton.of(model)
@@ -244,8 +259,8 @@ def fuse_rest_shape(scans: list, model, config: FusionConfig | None = None,
     rest = body_registration.rest_vertices + shift
     problems, poses = [], []
     for s in scans:
-        cfg = config.register if s.kind == "body" else dataclasses.replace(
-            config.register, pose_prior=config.closeup_pose_prior)
+        cfg = dataclasses.replace(config.register, pose_prior=config.neutral_pose_prior if s.kind == "body"
+                                  else config.closeup_pose_prior)
         clean, _ = prepare_scan(s.scan, kind=s.kind)
         prob = _Problem(model, clean, s.kind, s.landmarks if s.kind == "body" else None, cfg)
         prob.landmark_scale = cfg.landmark_weight * cfg.landmark_late
