@@ -20,5 +20,4 @@ from ghum_dr.register.triangulate import Triangulation, triangulate
 __all__ = ["register_scan", "Registration", "RegisterConfig", "Landmarks", "Scan", "ScanError",
            "load_scan", "prepare_scan", "ACAP", "mesh_edges", "triangulate", "Triangulation",
            "registration_metrics", "region_masks", "save_registration", "fuse_rest_shape", "register_neutral",
-           "register_posed",
-           "register_subject", "FusionConfig", "RestShape", "SubjectScan"]
+           "register_posed", "register_subject", "FusionConfig", "RestShape", "SubjectScan"]
