@@ -167,6 +167,8 @@ def run_subject(world, subject, model, args) -> dict:
 def main(argv=None) -> int:
     import ghum_dr
     from ghum_dr.io import atomic_path, commit
+    from ghum_dr.register import RegisterConfig
+    from ghum_dr.register.fusion import FusionConfig
     from ghum_dr.world import World
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -183,8 +185,6 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = p.parse_args(argv)
     if args.rest_prior is None:
-        from ghum_dr.register.fusion import FusionConfig
-
         args.rest_prior = FusionConfig().rest_prior
     model = ghum_dr.load(f"{ghum_dr.model_drjit.model_family(args.model)}-artist")  # fusion deforms the artist template
     world = World.open(args.world)
@@ -192,8 +192,9 @@ def main(argv=None) -> int:
     result = json.loads(path.read_text()) if path.is_file() else {}
     result.update({"benchmark": "register_fusion", "world": str(args.world), "machine": platform.processor() or platform.machine(),
                    "command": "benchmarks/bench_register_fusion.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])})
+    # session 6: calibrated landmarks and 3 stage-2 starts (results of older solvers keep their keys)
     key = (f"{model.family}_{args.closeups}_closeups_rest_prior{args.rest_prior:g}"
-           f"_neutral_pose_prior{FusionConfig().neutral_pose_prior:g}")
+           f"_neutral_pose_prior{FusionConfig().neutral_pose_prior:g}_calibrated_starts{RegisterConfig().param_starts}")
     entries = result.setdefault(key, {})
     for subject in args.subjects:
         entries[f"s{subject:03d}"] = run_subject(world, subject, model, args)

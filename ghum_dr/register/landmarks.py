@@ -47,18 +47,26 @@ class ScanLandmarks:
     n_renders: int
     n_detected: int
 
-    def for_model(self, model):
-        """The landmarks as :class:`Landmarks` on ``model``'s topology (valid ones only)."""
+    def for_model(self, model, calibration="default"):
+        """The landmarks as :class:`Landmarks` on ``model``'s topology (valid ones only).
+
+        calibration: the detectors' measured bias (:mod:`ghum_dr.register.calibration`):
+        "default" (the packaged table), a ``LandmarkCalibration``, or None (none)."""
         from ghum_dr.keypoints import keypoint_weights
+        from ghum_dr.register.calibration import default_calibration
         from ghum_dr.register.register import Landmarks
 
+        if calibration == "default":
+            calibration = default_calibration()
         out = Landmarks()
+        offsets = {"surface": [], "joint": []}   # (anchor, offset) per landmark, by kind
         faces = np.asarray(model.faces)
         for name, entry in self.sets.items():
             w = keypoint_weights(model, name)
             for k, (point, kind) in enumerate(zip(entry["points"], entry["kinds"])):
                 if not np.isfinite(point).all():
                     continue
+                n_before = len(out)
                 if kind == "surface":
                     vids, bary = w.vertex_ids[k], w.vertex_w[k]
                     tri = _triangle_of(faces, vids)
@@ -71,6 +79,14 @@ class ScanLandmarks:
                 else:
                     (j0, j1), (w0, w1) = w.joint_ids[k], w.joint_w[k]
                     out.joints.append((int(j0), np.asarray(point), int(j1), float(w1)))
+                if len(out) > n_before:
+                    found = calibration.offset(name, entry["names"][k]) if calibration else None
+                    anchor, offset = found if found else (model.skeleton.names[0], np.zeros(3))
+                    offsets[kind].append((model.skeleton.index(anchor), offset))
+        if calibration:
+            pairs = offsets["surface"] + offsets["joint"]
+            out = Landmarks(out.surface, out.joints, np.array([a for a, _ in pairs], np.int64).reshape(-1),
+                            np.array([o for _, o in pairs], np.float64).reshape(-1, 3))
         return out
 
     def to_json(self) -> dict:

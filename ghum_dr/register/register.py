@@ -49,13 +49,46 @@ REGIONS = ("body", "head", "hand_l", "hand_r")
 class Landmarks:
     """3D landmark targets (metres). surface: list of (triangle id, barycentric (3,), target
     (3,)) on the template's triangles; joints: list of (joint index, target (3,)) or
-    (joint a, target, joint b, fraction): the point ``fraction`` of the way from a to b."""
+    (joint a, target, joint b, fraction): the point ``fraction`` of the way from a to b.
+
+    A detector's systematic bias (:mod:`ghum_dr.register.calibration`) moves each model point
+    by ``offsets`` (L, 3), metres in rest coordinates, turned with joint ``anchors`` (L,):
+    point = surface or joint point + R_anchor @ offset. Order: surface entries, then joints.
+    None: no offsets."""
 
     surface: list = dataclasses.field(default_factory=list)
     joints: list = dataclasses.field(default_factory=list)
+    anchors: np.ndarray | None = None
+    offsets: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.surface) + len(self.joints)
+
+    def __post_init__(self):
+        if (self.anchors is None) != (self.offsets is None):
+            raise ValueError("Landmarks: give both anchors (L,) and offsets (L, 3), or neither.")
+        if self.offsets is not None:
+            self.anchors = np.asarray(self.anchors, np.int64).reshape(-1)
+            self.offsets = np.asarray(self.offsets, np.float64).reshape(-1, 3)
+            if len(self.anchors) != len(self) or len(self.offsets) != len(self):
+                raise ValueError(f"Landmarks: {len(self)} landmarks but {len(self.anchors)} anchors and "
+                                 f"{len(self.offsets)} offsets; expected one of each per landmark.")
+
+    def subset(self, keep: np.ndarray) -> "Landmarks":
+        """The landmarks where ``keep`` (L,) bool is set (surface first, then joints)."""
+        keep = np.asarray(keep, bool)
+        n_s = len(self.surface)
+        out = Landmarks([e for e, k in zip(self.surface, keep[:n_s]) if k],
+                        [e for e, k in zip(self.joints, keep[n_s:]) if k])
+        if self.offsets is not None:
+            out.anchors, out.offsets = self.anchors[keep], self.offsets[keep]
+        return out
+
+    def offset_points(self, posed: Posed) -> np.ndarray:
+        """(L, 3) R_anchor @ offset on ``posed`` (zeros without offsets)."""
+        if self.offsets is None:
+            return np.zeros((len(self), 3))
+        return np.einsum("lab,lb->la", posed.rotations[self.anchors], self.offsets)
 
 
 @dataclasses.dataclass
@@ -89,7 +122,9 @@ class RegisterConfig:
                                       # head: 3e-5 gives ICP 0.32 / vertex error 3.9 mm, 3e-4 0.39 / 2.9 mm
     acap_pose_iterations: int = 1     # pose LM iterations after each ACAP round
     cg_rtol: float = 1e-4             # relative residual of the ACAP stage's conjugate-gradient solve
-    param_starts: int = 1             # stage-1 starts carried through stage 2 (best kept; 2 measured no better)
+    param_starts: int = 3             # stage-1 starts carried through stage 2, the lowest Chamfer kept: on the
+                                      # small world's 6 posed GHUML bodies (calibrated landmarks) 1 start left
+                                      # s000_02 at 26.9 mm, 3 starts 5.3 mm; mean 8.5 mm (session 6)
     hand_restart_iterations: int = 6  # finger LM iterations per start of a body scan's hand without
                                       # hand landmarks (0: no restarts; see _restart_hands)
     closeup_starts: int = 3           # the same for a close-up without landmarks (principal-axis starts)
@@ -188,9 +223,11 @@ class _Problem:
         return ((x - target) * normal).sum(1)
 
     def landmark_residuals(self, posed: Posed) -> np.ndarray:
-        out = [np.einsum("c,cd->d", b, posed.vertices[self.faces[t]]) - y for t, b, y in self.landmarks.surface]
-        out += [_joint_point(posed.joints, entry) - entry[1] for entry in self.landmarks.joints]
-        return np.concatenate(out) if out else np.zeros(0)
+        """(3L,) model landmark positions minus their targets."""
+        if not len(self.landmarks):
+            return np.zeros(0)
+        targets = [y for _, _, y in self.landmarks.surface] + [e[1] for e in self.landmarks.joints]
+        return (_landmark_points(self, posed) - np.reshape(targets, (-1, 3))).ravel()
 
     def cost(self, posed: Posed, rows, theta, beta=None) -> float:
         c = self.config
@@ -301,7 +338,22 @@ def _landmark_jacobian(prob, posed, rest, free, shape_basis):
                            for k in range(len(shape_basis))], axis=2)
             Jj = np.concatenate([Jj, np.einsum("lj,jdk->ldk", mix, Js)], axis=2)
         rows.append(Jj.reshape(-1, Jj.shape[-1]))
-    return np.concatenate(rows)
+    J = np.concatenate(rows)
+    if prob.landmarks.offsets is not None:
+        J[:, :len(free)] += _offset_jacobian(prob, posed)[..., free].reshape(-1, len(free))
+    return J
+
+
+def _offset_jacobian(prob, posed) -> np.ndarray:
+    """(L, 3, n_dofs + 3) d (R_anchor @ offset) / d [theta, translation]: an angle of joint j
+    turns the offset about its world axis u_k when j is the anchor or one of its ancestors."""
+    lm = prob.landmarks
+    arm = lm.offset_points(posed)                                        # (L, 3)
+    moves = prob.art.subtree[prob.model.skeleton.dof_joint][:, lm.anchors]   # (n_dofs, L)
+    J = moves[..., None] * np.cross(prob.art.dof_axes(posed)[:, None, :], arm[None])
+    out = np.zeros((len(arm), 3, prob.n_dofs + 3))
+    out[:, :, :prob.n_dofs] = np.transpose(J, (1, 2, 0))
+    return out
 
 
 def _lm_pose(prob: _Problem, rest_fn, theta, translation, beta, free, iterations, gate_fn,
@@ -650,9 +702,7 @@ def drop_landmark_outliers(prob: _Problem, posed: Posed) -> int:
         return 0
     r = np.linalg.norm(prob.landmark_residuals(posed).reshape(-1, 3), axis=1)
     keep = r <= max(prob.config.landmark_outlier, 3 * float(np.median(r)))
-    n_s = len(prob.landmarks.surface)
-    prob.landmarks = Landmarks([e for e, k in zip(prob.landmarks.surface, keep[:n_s]) if k],
-                               [e for e, k in zip(prob.landmarks.joints, keep[n_s:]) if k])
+    prob.landmarks = prob.landmarks.subset(keep)
     return int((~keep).sum())
 
 
@@ -660,7 +710,7 @@ def _landmark_points(prob: _Problem, posed: Posed) -> np.ndarray:
     """(L, 3) model positions of the landmarks (surface first, then joints) on ``posed``."""
     pts = [np.einsum("c,cd->d", b, posed.vertices[prob.faces[t]]) for t, b, _ in prob.landmarks.surface]
     pts += [_joint_point(posed.joints, e) for e in prob.landmarks.joints]
-    return np.asarray(pts).reshape(-1, 3)
+    return np.asarray(pts).reshape(-1, 3) + prob.landmarks.offset_points(posed)
 
 
 CLOSEUP_HAND_STARTS = ("relaxed", "fist")   # finger poses tried for a hand without landmarks
