@@ -7,8 +7,8 @@ import pytest
 from ghum_dr.keypoints import keypoint_set, keypoints_numpy
 from ghum_dr.register import RegisterConfig, Scan, prepare_scan
 from ghum_dr.register.articulation import Articulation
-from ghum_dr.register.calibration import (LandmarkCalibration, Sample, anchor_joints, default_calibration,
-                                          measure_calibration)
+from ghum_dr.register.calibration import (LandmarkCalibration, Sample, anchor_chain, anchor_joints,
+                                          default_calibration, measure_calibration)
 from ghum_dr.register.landmarks import ScanLandmarks
 from ghum_dr.register.register import Landmarks, _landmark_jacobian, _Problem
 
@@ -151,3 +151,10 @@ def test_packaged_calibration_names_real_keypoints_and_joints(ghum_artist):
         assert offset.shape == (3,) and np.abs(offset).max() < 0.06
     # the shoulders' bias that motivated it: MediaPipe's shoulder is above the joint centre
     assert calibration.offset("mediapipe_pose", "left_shoulder")[1][1] > 0.01
+    # body-set keypoints never ride on finger joints (their angles are unobserved without hand landmarks)
+    s = ghum_artist.skeleton
+    fingers = {s.names[j] for j in s.dof_joint[np.concatenate([s.group_dofs("hand_l"), s.group_dofs("hand_r")])]}
+    body_anchors = {anchor for (set_name, _), (anchor, _) in calibration.entries.items() if set_name == "mediapipe_pose"}
+    assert body_anchors and not body_anchors & fingers
+    assert anchor_chain(ghum_artist, "thumb_2_l", fingers=False)[0] == "wrist_l"
+    assert anchor_chain(ghum_artist, "thumb_2_l", fingers=True)[:2] == ["thumb_2_l", "thumb_1_l"]

@@ -529,17 +529,13 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
         init_kind = "landmarks" if len(prob.landmarks) >= 4 else "yaw starts (no landmarks)"
     else:
         init_kind = "given"
+    rest_fn, shape_basis = (rest_of, basis) if rest_prior is None else (stage1_rest, None)
+
     for k, (_, theta, translation) in enumerate(starts[:n_starts]):
         prob.landmarks = all_landmarks
         dropped = drop_landmark_outliers(prob, prob.art.pose(stage1_rest(beta0), theta, translation))
-        if rest_prior is None:
-            theta, translation, beta = _lm_pose(prob, rest_of, theta, translation, beta0, free,
-                                                config.param_iterations, lambda it: gates[it], True, basis,
-                                                history, "param")
-        else:
-            theta, translation, beta = _lm_pose(prob, stage1_rest, theta, translation, beta0, free,
-                                                config.param_iterations, lambda it: gates[it], True, None,
-                                                history, "param")
+        theta, translation, beta = _lm_pose(prob, rest_fn, theta, translation, beta0, free, config.param_iterations,
+                                            lambda it: gates[it], True, shape_basis, history, "param")
         score = _truncated_chamfer(prob, prob.art.pose(stage1_rest(beta), theta, translation), config.gate_end)
         history.append({"stage": "param_start", "start": k, "chamfer": score})
         if best is None or score < best[0]:
