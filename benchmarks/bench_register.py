@@ -50,28 +50,27 @@ def peak_mb() -> float:
 
 def landmark_accuracy(found, truth) -> dict:
     """Triangulated landmarks vs the world's ground-truth keypoints (GHUM truth mesh and
-    joints through the keypoint tables), per group: count, median and mean error (mm)."""
+    joints through the keypoint tables), per group: count, median and mean error (mm), and
+    the median against the keypoints moved by the packaged landmark calibration
+    (``calibrated_median_mm``: what is left after removing MediaPipe's measured bias)."""
     import ghum_dr
-    from ghum_dr.keypoints import keypoint_set, keypoint_weights
+    from ghum_dr.register.calibration import default_calibration, expected_landmarks, world_sample
 
     ghum = ghum_dr.load("ghum-artist")  # the world's truth is in the artist's rig
+    sample = world_sample(truth, found, ghum)
     out = {}
     for group, names in LANDMARK_GROUPS.items():
-        errors = []
+        errors, calibrated = [], []
         for name in names:
             if name not in found.sets:
                 continue
-            w, kinds = keypoint_weights(ghum, name), keypoint_set(name).kinds
-            for k, point in enumerate(found.sets[name]["points"]):
-                if not np.isfinite(point).all():
-                    continue
-                if kinds[k] == "surface":
-                    ref = np.einsum("c,cd->d", w.vertex_w[k], truth.ghum_vertices[w.vertex_ids[k]])
-                else:
-                    ref = np.einsum("c,cd->d", w.joint_w[k], truth.joints[w.joint_ids[k]])
-                errors.append(1000 * np.linalg.norm(point - ref))
-        out[group] = ({"n": len(errors), "median_mm": float(np.median(errors)), "mean_mm": float(np.mean(errors))}
-                      if errors else {"n": 0})
+            points = np.asarray(found.sets[name]["points"], np.float64)
+            ok = np.isfinite(points).all(1)
+            for reference, into in ((expected_landmarks(sample, name, ghum), errors),
+                                    (expected_landmarks(sample, name, ghum, default_calibration()), calibrated)):
+                into += (1000 * np.linalg.norm(points[ok] - reference[ok], axis=1)).tolist()
+        out[group] = ({"n": len(errors), "median_mm": float(np.median(errors)), "mean_mm": float(np.mean(errors)),
+                       "calibrated_median_mm": float(np.median(calibrated))} if errors else {"n": 0})
     return out
 
 

@@ -122,11 +122,11 @@ class Sample:
     rotations: np.ndarray
 
 
-def world_sample(item, landmarks, ghum) -> Sample:
-    """A :class:`Sample` of a scan-world item (truth posed by GHUM's kinematics)."""
+def world_sample(truth, landmarks, ghum) -> Sample:
+    """A :class:`Sample` of a scan-world item's ``truth`` (``item.load_truth()``), its joint
+    rotations from GHUM's kinematics."""
     from ghum_dr.kinematics import forward_kinematics
 
-    truth = item.load_truth()
     a = truth.arrays
     rot, _ = forward_kinematics(ghum.skeleton, a["theta"][None], a["translation"][None], a["rest_joints"],
                                 np.asarray(ghum.arrays["joint_frames"], np.float64))
@@ -150,25 +150,37 @@ def anchor_chain(ghum, joint: str, fingers: bool, levels: int = ANCHOR_LEVELS) -
     return [s.names[j] for j in chain]
 
 
+def expected_landmarks(sample: Sample, set_name: str, ghum, calibration: LandmarkCalibration | None = None):
+    """(K, 3) where the detector's landmarks of a set lie on ``sample``'s truth: the keypoints,
+    moved by R_anchor @ offset where ``calibration`` has an offset."""
+    from ghum_dr.keypoints import keypoint_set, keypoints_numpy
+
+    points = keypoints_numpy(ghum, (sample.vertices, sample.joints), set_name)[0]
+    for k, name in enumerate(keypoint_set(set_name).names):
+        found = calibration.offset(set_name, name) if calibration else None
+        if found:
+            points[k] += sample.rotations[ghum.skeleton.index(found[0])] @ found[1]
+    return points
+
+
 def local_offsets(samples: list[Sample], ghum) -> dict:
     """{(set, keypoint): (anchor names (C,), [(scan index, offsets (C, 3))])}: every landmark
     found, as offsets in the rest frame of each anchor of its :func:`anchor_chain`, with the
     mirrored samples of its left/right counterpart pooled in."""
-    from ghum_dr.keypoints import keypoint_set, keypoint_weights
+    from ghum_dr.keypoints import keypoint_set
 
     raw, chains = {}, {}
     for s, sample in enumerate(samples):
         for set_name, entry in sample.landmarks.sets.items():
-            kset, w = keypoint_set(set_name), keypoint_weights(ghum, set_name)
+            names, truth = keypoint_set(set_name).names, expected_landmarks(sample, set_name, ghum)
             for k, (point, anchor) in enumerate(zip(np.asarray(entry["points"], np.float64),
                                                     anchor_joints(ghum, set_name))):
                 if not np.isfinite(point).all():
                     continue
-                key = (set_name, kset.names[k])
+                key = (set_name, names[k])
                 chain = chains.setdefault(key, anchor_chain(ghum, anchor, set_name.startswith("mediapipe_hand_")))
                 rot = sample.rotations[[ghum.skeleton.index(j) for j in chain]]
-                truth = w.vertex_w[k] @ sample.vertices[w.vertex_ids[k]] + w.joint_w[k] @ sample.joints[w.joint_ids[k]]
-                raw.setdefault(key, []).append((s, np.einsum("cba,b->ca", rot, point - truth)))
+                raw.setdefault(key, []).append((s, np.einsum("cba,b->ca", rot, point - truth[k])))
     pooled = {}
     for key, values in raw.items():
         counterpart = _mirror_key(*key)
@@ -245,7 +257,7 @@ def main(argv=None):
         for item in world.items:
             path = folder / item.id / "landmarks.json"
             if item.kind == "body" and path.is_file():
-                samples.append(world_sample(item, ScanLandmarks.load(path), ghum))
+                samples.append(world_sample(item.load_truth(), ScanLandmarks.load(path), ghum))
                 used.append(f"{world_path.name}/{item.id}")
     report = {"measured_on": used, "detector": "capture_landmarks: MediaPipe Holistic + face crop on Mitsuba "
               "renders of world body scans, 6 views x 3 radii",
