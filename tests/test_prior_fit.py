@@ -64,7 +64,12 @@ def test_latent_objective_gradient_matches_finite_differences(ghum, kinematic, m
     assert obj.latent_prior() is kinematic
     start = p.numpy()  # away from the optimum (the truth), where the keypoint term is flat
     free = F._free_theta(ghum, ["body"])
-    start.theta[0, free] = ghum.skeleton.clamp(start.theta[0] + 0.15)[free]
+    # and 5 % of each range inside the limits: at a limit the flow's squashing clips (its
+    # gradient is 0 there), so a central difference straddling it failed now and then
+    lower, upper = ghum.joint_limits
+    bounded = np.isfinite(lower) & np.isfinite(upper)
+    margin = np.where(bounded, 0.05 * (upper - lower), 0.0)
+    start.theta[0, free] = np.clip(start.theta[0] + 0.15, lower + margin, upper - margin)[free]
     lay = latent_layout(ghum, kinematic, ["body"], start)
     terms = {"keypoints", "pose_prior", "joint_limits"}
     x = lay.x0()
