@@ -182,7 +182,8 @@ def set_definitions() -> dict:
 
 
 # ---------------------------------------------------------------------------- rules
-def _dense_weights(model):
+def dense_skin_weights(model) -> np.ndarray:
+    """(V, J) skinning weights of ``model`` as a dense array."""
     n = model.n_vertices
     w = np.zeros((n, model.skeleton.n_joints))
     np.add.at(w, (np.repeat(np.arange(n), model.arrays["skin_joints"].shape[1]),
@@ -288,7 +289,7 @@ def _mouth_points(model, mesh, head_ids):
 
 def _chin_vertex(model, mesh):
     v = mesh.v
-    weights = _dense_weights(model)
+    weights = dense_skin_weights(model)
     head = np.flatnonzero(model.part_labels == model.part_names.index("head"))
     midline = head[np.abs(v[head, 0]) < 1e-6]
     jaw = midline[weights[midline].argmax(axis=1) == model.skeleton.index("jaw")]
@@ -305,7 +306,7 @@ def surface_points(model) -> dict:
     names = model.part_names
     part = {p: np.flatnonzero(model.part_labels == i) for i, p in enumerate(names)}
     head = part["head"]
-    weights = _dense_weights(model)
+    weights = dense_skin_weights(model)
     dominant = weights.argmax(axis=1)
     frames = np.asarray(model.joint_frames, np.float64)
     centres = model.rest_joints()

@@ -111,6 +111,9 @@ def test_calibration_recovers_known_biases_and_drops_noise(ghum_artist, rng, tmp
     (tmp_path / "bad.json").write_text('{"format": "other"}')
     with pytest.raises(ValueError, match="format 'other', expected"):
         LandmarkCalibration.load(tmp_path / "bad.json")
+    (tmp_path / "cut.json").write_text('{"format": "ghum_dr.landmark')
+    with pytest.raises(ValueError, match="cut.json: not a landmark calibration JSON"):
+        LandmarkCalibration.load(tmp_path / "cut.json")
     with pytest.raises(ValueError, match="no samples"):
         measure_calibration([], ghum_artist)
 

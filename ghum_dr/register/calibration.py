@@ -80,7 +80,12 @@ class LandmarkCalibration:
 
     @classmethod
     def load(cls, path) -> "LandmarkCalibration":
-        return cls.from_json(json.loads(Path(path).read_text()), str(path))
+        try:
+            data = json.loads(Path(path).read_text())
+        except ValueError as exc:
+            raise ValueError(f"{path}: not a landmark calibration JSON ({exc}); write one with "
+                             "`python -m ghum_dr.register.calibration`.") from exc
+        return cls.from_json(data, str(path))
 
 
 @functools.lru_cache(maxsize=1)
@@ -92,22 +97,12 @@ def default_calibration() -> LandmarkCalibration:
 
 def anchor_joints(ghum, set_name: str) -> list[str]:
     """Anchor joint name of every keypoint of a set (see the module docstring)."""
-    from ghum_dr.keypoints import keypoint_set, keypoint_weights
+    from ghum_dr.keypoints import dense_skin_weights, keypoint_set, keypoint_weights
 
     kset, w = keypoint_set(set_name), keypoint_weights(ghum, set_name)
-    skin_joints = np.asarray(ghum.arrays["skin_joints"])
-    skin_weights = np.asarray(ghum.arrays["skin_weights"], np.float64)
-    names = ghum.skeleton.names
-    out = []
-    for k, kind in enumerate(kset.kinds):
-        if kind == "joint":
-            out.append(kset.joints[k])
-            continue
-        total = np.zeros(len(names))
-        for v, b in zip(w.vertex_ids[k], w.vertex_w[k]):
-            np.add.at(total, skin_joints[v], b * skin_weights[v])
-        out.append(names[int(np.argmax(total))])
-    return out
+    skin = np.einsum("kc,kcj->kj", w.vertex_w, dense_skin_weights(ghum)[w.vertex_ids])   # (K, J)
+    return [joint if kind == "joint" else ghum.skeleton.names[int(np.argmax(row))]
+            for kind, joint, row in zip(kset.kinds, kset.joints, skin)]
 
 
 @dataclasses.dataclass
@@ -169,12 +164,13 @@ def local_offsets(samples: list[Sample], ghum) -> dict:
     mirrored samples of its left/right counterpart pooled in."""
     from ghum_dr.keypoints import keypoint_set
 
-    raw, chains = {}, {}
+    raw, chains, anchors = {}, {}, {}
     for s, sample in enumerate(samples):
         for set_name, entry in sample.landmarks.sets.items():
             names, truth = keypoint_set(set_name).names, expected_landmarks(sample, set_name, ghum)
-            for k, (point, anchor) in enumerate(zip(np.asarray(entry["points"], np.float64),
-                                                    anchor_joints(ghum, set_name))):
+            if set_name not in anchors:
+                anchors[set_name] = anchor_joints(ghum, set_name)
+            for k, (point, anchor) in enumerate(zip(np.asarray(entry["points"], np.float64), anchors[set_name])):
                 if not np.isfinite(point).all():
                     continue
                 key = (set_name, names[k])
