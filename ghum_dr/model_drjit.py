@@ -1226,7 +1226,10 @@ class GhumModel:
     def _runner(self, batch: int, structure: _Structure | None = None, external_correctives: bool = False) -> _Runner:
         """The frozen functions for ``batch`` (default structure: the linear kernels only)."""
         structure = self.structure if structure is None else structure
-        key = (batch, structure, external_correctives)  # structure of the frozen inputs
+        # The thread count is part of the key: a recording's per-thread gradient copies
+        # (ReduceMode.Expand) are laid out for the workers it was recorded with, and replayed
+        # on another count they reduce wrongly (measured: 1 backward in 4 off by up to 98 %).
+        key = (batch, structure, external_correctives, dr.thread_count())
         if key not in self._runners:
             self._runners[key] = _Runner(structure, batch)
         return self._runners[key]

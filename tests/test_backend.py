@@ -64,3 +64,29 @@ def test_deterministic_runs_on_one_thread_and_restores(any_model):
     with pytest.raises(RuntimeError), ghum_dr.deterministic():
         raise RuntimeError("inside")
     assert dr.thread_count() == before
+
+
+def test_gradients_right_after_a_deterministic_block(any_model):
+    """A frozen function recorded on one thread (inside ``deterministic()``) and replayed
+    on two reduced its per-thread gradient copies wrongly: about one backward pass in four
+    was off by up to 98 % (seen as an intermittent finite-difference failure in CI). The
+    frozen functions are now kept per thread count."""
+    import drjit as dr
+    import numpy as np
+
+    import ghum_dr
+
+    p = any_model.sample(3, seed=5, pose_scale=0.3)  # a batch size no other test records
+    weights = np.random.default_rng(0).normal(size=3 * 3 * any_model.n_vertices)
+
+    def gradient():
+        q = p.to_drjit(requires_grad=True)
+        w = type(q.theta.array)(weights.astype(np.float32))
+        dr.backward(dr.sum(any_model(q).vertices.array * w))
+        return dr.grad(q.theta).numpy().copy()
+
+    with ghum_dr.deterministic():
+        reference = gradient()
+    scale = np.abs(reference).max()
+    worst = max(np.abs(gradient() - reference).max() for _ in range(24)) / scale
+    assert worst < 1e-4, worst
