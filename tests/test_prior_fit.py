@@ -64,8 +64,8 @@ def test_latent_objective_gradient_matches_finite_differences(ghum, kinematic, m
     assert obj.latent_prior() is kinematic
     start = p.numpy()  # away from the optimum (the truth), where the keypoint term is flat
     free = F._free_theta(ghum, ["body"])
-    # and 5 % of each range inside the limits: at a limit the flow's squashing clips (its
-    # gradient is 0 there), so a central difference straddling it failed now and then
+    # and 5 % of each range inside the limits, where the flow's squashing clips (gradient 0)
+    # and a central difference would straddle the kink
     lower, upper = ghum.joint_limits
     bounded = np.isfinite(lower) & np.isfinite(upper)
     margin = np.where(bounded, 0.05 * (upper - lower), 0.0)
