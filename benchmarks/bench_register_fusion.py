@@ -125,7 +125,7 @@ def run_subject(world, subject, model, args) -> dict:
         closeups = [(f"s{subject:03d}_{k}_neutral_rescan", k, neutral_closeup(world, body, k))
                     for k in ("head", "hand_l", "hand_r")]
     posed = [i for i in items if i.kind == "body" and i.pose_kind != "neutral"][:args.posed]
-    config = FusionConfig(rest_prior=args.rest_prior)
+    config = FusionConfig(rest_prior=args.rest_prior, neutral_pose_prior=args.neutral_pose_prior)
     out = {"subject": subject, "body": body.id, "closeups": [c[0] for c in closeups],
            "closeup_points": [len(c[2].points) for c in closeups], "timings": {}}
 
@@ -181,11 +181,14 @@ def main(argv=None) -> int:
                         "close-ups; none: the body scan alone (constraints and rounds, no close-ups)")
     p.add_argument("--posed", type=int, default=2, help="posed bodies per subject")
     p.add_argument("--rest-prior", type=float, default=None, help="default: FusionConfig().rest_prior")
+    p.add_argument("--neutral-pose-prior", type=float, default=None, help="default: FusionConfig().neutral_pose_prior")
     p.add_argument("--cache", type=Path, default=Path("out/bench_fusion"))
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = p.parse_args(argv)
     if args.rest_prior is None:
         args.rest_prior = FusionConfig().rest_prior
+    if args.neutral_pose_prior is None:
+        args.neutral_pose_prior = FusionConfig().neutral_pose_prior
     model = ghum_dr.load(f"{ghum_dr.model_drjit.model_family(args.model)}-artist")  # fusion deforms the artist template
     world = World.open(args.world)
     path = args.out / "register_fusion.json"
@@ -194,7 +197,7 @@ def main(argv=None) -> int:
                    "command": "benchmarks/bench_register_fusion.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])})
     # session 6: calibrated landmarks and 3 stage-2 starts (results of older solvers keep their keys)
     key = (f"{model.family}_{args.closeups}_closeups_rest_prior{args.rest_prior:g}"
-           f"_neutral_pose_prior{FusionConfig().neutral_pose_prior:g}_calibrated_starts{RegisterConfig().param_starts}")
+           f"_neutral_pose_prior{args.neutral_pose_prior:g}_calibrated_starts{RegisterConfig().param_starts}")
     entries = result.setdefault(key, {})
     for subject in args.subjects:
         entries[f"s{subject:03d}"] = run_subject(world, subject, model, args)

@@ -71,12 +71,18 @@ class FusionConfig:
     acap_stiffness: tuple = (0.05, 0.02, 0.01)   # s per round (the body registration ends at 0.01)
     bone_weight: float = 1e-3            # w_o of eq. 8
     closeup_pose_prior: float = 1e-6     # p_d on a close-up's non-root angles, per rad^2
-    neutral_pose_prior: float = 1e-5     # the same on the neutral body scan (its registration and
+    neutral_pose_prior: float = 1e-3     # the same on the neutral body scan (its registration and
                                          # the fusion's pose updates): a neutral scan stands in the
                                          # template's rest pose, and angles no data fixes (eyes, eyelids,
                                          # scapulae, fingers; up to 23 deg with RegisterConfig's 1e-8)
-                                         # bend the rest shape instead. Small world, 3 subjects, X-bar
-                                         # error 10.6 / 7.6 / 4.7 -> 8.6 / 5.0 / 3.9 mm
+                                         # bend the rest shape instead; so do small hip and spine angles
+                                         # (2.4 deg at 1e-5) that trade against the shape space. Small
+                                         # world, 3 subjects (s001 / s002 / s000), X-bar error
+                                         # 10.6 / 7.6 / 4.7 mm (1e-8), 8.6 / 5.0 / 4.2 (1e-5),
+                                         # 4.8 / 5.2 / 3.3 (1e-3). Per rad^2, relative to the mean
+                                         # ICP residual^2: 1 deg costs what 0.55 mm rms of ICP does, so
+                                         # lower it for neutral scans that stand visibly away from
+                                         # the template's rest pose
     penalty: float = 1.0                 # initial augmented-Lagrangian mu (per m^2)
     al_steps: int = 2                    # shape steps (each followed by a multiplier update) per round
     pose_iterations: int = 2             # LM iterations per scan per round
