@@ -84,18 +84,19 @@ def test_scan_landmarks_round_trip(tmp_path):
     assert list(back.sets["mediapipe_pose"]["kinds"]) == ["joint", "surface"]
 
 
-def test_hand_restart_curls_a_fist_the_stage_2_fit_left_straight(ghuml_artist):
-    """A body scan whose left hand is a fist and right hand relaxed, with the stage-2 pose
-    right except for straight fingers (what articulated ICP leaves when no hand landmarks
-    are found): the finger restarts bring the hands to the truth; a hand whose finger joints
-    were detected is left as it is."""
+def test_hand_restart_curls_the_fingers_the_stage_2_fit_left_straight(ghuml_artist):
+    """A body scan whose left hand points (index straight, the others curled) and right
+    hand is relaxed, with the stage-2 pose right except for straight fingers (what
+    articulated ICP leaves when no hand landmarks are found): the finger restarts from the
+    screened hand-pose library bring the hands to the truth, also a hand with hand-detector
+    landmarks (they stay in the fit)."""
     import trimesh
 
     from ghum_dr.register.register import _restart_hands
     from ghum_dr.world.poses import gesture_pose
 
     sk = ghuml_artist.skeleton
-    theta = gesture_pose("fist", "l", skeleton=sk)
+    theta = gesture_pose("point", "l", skeleton=sk)
     theta = gesture_pose("relaxed", "r", theta=theta, skeleton=sk)
     theta = np.clip(theta, *ghuml_artist.joint_limits)
     translation = np.array([0.0, 0.9, 0.0])
@@ -117,12 +118,20 @@ def test_hand_restart_curls_a_fist_the_stage_2_fit_left_straight(ghuml_artist):
 
     history = []
     restarted = _restart_hands(prob, rest, straight, translation, np.zeros(ghuml_artist.n_shape), history)
-    assert hand_error(straight, "l") > 0.02                      # the straight fist is >2 cm off
+    assert hand_error(straight, "l") > 0.015                     # the straight hand is >1.5 cm off
     assert hand_error(restarted, "l") < 0.004, hand_error(restarted, "l")
     assert hand_error(restarted, "r") < hand_error(straight, "r")
-    assert {h["start"] for h in history} == {"stage 2", "relaxed", "fist"}
-    # the hand detector's landmarks (its finger joints) mark the left hand as placed already
+    from ghum_dr.prior.hand_poses import POSES
+
+    for side in "lr":
+        starts = [h["start"] for h in history if h["side"] == side]
+        assert starts[0] == "stage 2" and len(starts) == 1 + RegisterConfig().hand_restart_starts
+        assert set(starts[1:]) <= set(POSES)
+    # a hand with detector landmarks (here 1 cm noisy finger joints) is restarted too, with
+    # the landmarks in the fit: stage 2 may have left it wrong as well
+    true_joints = prob.art.pose(rest, theta, translation).joints
+    noise = np.random.default_rng(0).normal(scale=0.01 / np.sqrt(3), size=true_joints.shape)
     finger_joints = sorted(set(sk.dof_joint[fingers["l"]].tolist()))
-    prob.landmarks = Landmarks(joints=[(j, np.zeros(3)) for j in finger_joints])
-    kept = _restart_hands(prob, rest, straight, translation, np.zeros(ghuml_artist.n_shape), [])
-    assert np.array_equal(kept[fingers["l"]], straight[fingers["l"]])
+    prob.landmarks = Landmarks(joints=[(j, true_joints[j] + noise[j]) for j in finger_joints])
+    restarted = _restart_hands(prob, rest, straight, translation, np.zeros(ghuml_artist.n_shape), [])
+    assert hand_error(restarted, "l") < 0.004, hand_error(restarted, "l")

@@ -125,8 +125,9 @@ class RegisterConfig:
     param_starts: int = 3             # stage-1 starts carried through stage 2, the lowest Chamfer kept: on the
                                       # small world's 6 posed GHUML bodies (calibrated landmarks) 1 start left
                                       # s000_02 at 26.9 mm, 3 starts 5.3 mm; mean 8.5 mm (session 6)
-    hand_restart_iterations: int = 6  # finger LM iterations per start of a body scan's hand without
-                                      # hand landmarks (0: no restarts; see _restart_hands)
+    hand_restart_iterations: int = 6  # finger LM iterations per restart of a body scan's hand
+                                      # (0: no restarts; see _restart_hands)
+    hand_restart_starts: int = 3      # hand-pose library gestures refined per such hand (after screening)
     closeup_starts: int = 3           # the same for a close-up without landmarks (principal-axis starts)
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
     seed: int = 0
@@ -617,12 +618,15 @@ def _initial_alignment(prob: _Problem, rest_fn, beta, history):
         # hand): the region's principal axes matched to the scan's, under every sign /
         # minor-axis-order ambiguity, refined by rigid ICP; the best start wins below
         frame = prob.art.frames[0]
+        candidates = []
         for hand in _closeup_hand_poses(prob):
             posed_hand = prob.art.pose(rest, hand, np.zeros(3))
-            for R in _principal_axis_rotations(posed_hand.vertices[prob.region], prob.scan.points):
+            area = _vertex_areas(posed_hand.vertices, prob.faces)[prob.region]
+            for R in _principal_axis_rotations(posed_hand.vertices[prob.region], prob.scan.points, area):
                 theta = hand.copy()
                 theta[root_dofs] = Rotation.from_matrix(frame.T @ R @ frame).as_euler("XYZ")
-                starts.append((theta, False))
+                candidates.append(theta)
+        starts = [(theta, False) for theta in _screen_starts(prob, rest, candidates, CLOSEUP_RIGID_STARTS)]
     else:
         axes = prob.art.dof_axes(posed0)[root_dofs]
         yaw_dof = root_dofs[np.argmax(np.abs(axes[:, 1]))]
@@ -642,7 +646,8 @@ def _initial_alignment(prob: _Problem, rest_fn, beta, history):
             if articulated:
                 theta, translation = _landmark_pose(prob, rest, theta, translation)
         else:
-            translation = prob.scan.points.mean(0) - posed.vertices[region].mean(0)
+            area = _vertex_areas(posed.vertices, prob.faces)[region]
+            translation = prob.scan.points.mean(0) - np.average(posed.vertices[region], axis=0, weights=area)
         theta, translation, _ = _lm_pose(prob, rest_fn, theta, translation, beta, free, c.init_iterations,
                                          lambda it: c.gate_start * 2, False, None, [], "align")
         cost = _truncated_chamfer(prob, prob.art.pose(rest, theta, translation), c.gate_start)
@@ -709,38 +714,44 @@ def _landmark_points(prob: _Problem, posed: Posed) -> np.ndarray:
     return np.asarray(pts).reshape(-1, 3) + prob.landmarks.offset_points(posed)
 
 
-CLOSEUP_HAND_STARTS = ("relaxed", "fist")   # finger poses tried for a hand without landmarks
-HAND_LANDMARKS_FROM_POSE = 3  # finger joints a body detector marks per hand (BlazePose: knuckles)
+CLOSEUP_RIGID_STARTS = 16  # close-up starts (finger pose x axis candidate) refined by rigid LM, after screening
 
 
 def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, history) -> np.ndarray:
-    """Finger angles of a body scan's hands that have no hand landmarks: the stage-2 fingers,
-    or each of :data:`CLOSEUP_HAND_STARTS` refined by finger-only LM (gate annealed 4 cm ->
-    ``gate_end``), whichever has the lowest hand-region truncated Chamfer. Articulated ICP from
-    straight fingers rarely curls them into a fist (the scan's fingers lie beyond the gate, or
-    a curled finger takes its neighbour's place), and MediaPipe often finds no hand in a
-    full-body render. Returns theta (n_dofs,)."""
+    """Finger angles of a body scan's hands: the stage-2 fingers, or one of the hand-pose
+    library's gestures (``ghum_dr.prior.hand_poses``) refined by finger-only LM (gate
+    annealed 4 cm -> ``gate_end``; landmarks stay in the fit), whichever has the lowest
+    hand-region truncated Chamfer. The library poses are screened unfitted by that score and
+    the best ``config.hand_restart_starts`` refined. Articulated ICP from straight fingers
+    rarely curls them (the scan's fingers lie beyond the gate, or a curled finger takes its
+    neighbour's place); MediaPipe often finds no hand in a full-body render, and the hands
+    it finds in fists and grasps are often wrong (on 3 world bodies whose hands it found,
+    the restarts took the hand error from 6.4 / 5.8 / 8.6 to 3.8 / 5.5 / 1.9 mm).
+    Returns theta (n_dofs,)."""
+    from ghum_dr.prior.hand_poses import POSES
     from ghum_dr.world.poses import gesture_pose
 
     c, skeleton = prob.config, prob.model.skeleton
     gates = np.geomspace(0.04, c.gate_end, c.hand_restart_iterations)
-    landmark_joints = {e[0] for e in prob.landmarks.joints}
     for side in "lr":
         dofs = skeleton.group_dofs(f"hand_{side}")
-        if len(set(skeleton.dof_joint[dofs].tolist()) & landmark_joints) > HAND_LANDMARKS_FROM_POSE:
-            continue  # a hand detector's landmarks: they already place the fingers
         mask = prob.model.hand_l_mask if side == "l" else prob.model.hand_r_mask
-        scored = []
-        for name in ("stage 2",) + CLOSEUP_HAND_STARTS:
-            fitted = theta
-            if name != "stage 2":  # the stage-2 fingers are converged already: scored as they are
-                start = theta.copy()
-                start[dofs] = np.clip(gesture_pose(name, side, skeleton=skeleton), prob.lower, prob.upper)[dofs]
-                fitted, _, _ = _lm_pose(prob, lambda b: rest, start, translation, beta, dofs,
-                                        c.hand_restart_iterations, lambda it: gates[it], True)
-            score = _region_chamfer(prob, prob.art.pose(rest, fitted, translation), mask, c.gate_end)
-            scored.append((score, name, fitted))
-            history.append({"stage": "hand_restart", "side": side, "start": name, "chamfer": score})
+
+        def score(th):
+            return _region_chamfer(prob, prob.art.pose(rest, th, translation), mask, c.gate_end)
+
+        screened = []
+        for name in POSES:
+            start = theta.copy()
+            start[dofs] = np.clip(gesture_pose(name, side, skeleton=skeleton), prob.lower, prob.upper)[dofs]
+            screened.append((score(start), name, start))
+        scored = [(score(theta), "stage 2", theta)]    # converged already: scored as it is
+        for _, name, start in sorted(screened, key=lambda entry: entry[0])[:c.hand_restart_starts]:
+            fitted, _, _ = _lm_pose(prob, lambda b: rest, start, translation, beta, dofs,
+                                    c.hand_restart_iterations, lambda it: gates[it], True)
+            scored.append((score(fitted), name, fitted))
+        for value, name, _ in scored:
+            history.append({"stage": "hand_restart", "side": side, "start": name, "chamfer": value})
         theta = min(scored, key=lambda entry: entry[0])[2]
     return theta
 
@@ -757,28 +768,54 @@ def _region_chamfer(prob: _Problem, posed: Posed, mask: np.ndarray, gate: float)
 
 
 def _closeup_hand_poses(prob: _Problem) -> list:
-    """Start poses (n_dofs,) for a close-up without landmarks: a hand in each of
-    :data:`CLOSEUP_HAND_STARTS` (the hand-pose library of ``ghum_dr.prior``: from straight
-    fingers, articulated ICP often puts a curled finger into its neighbour's place), a head
-    in the rest pose."""
+    """Start poses (n_dofs,) for a close-up without landmarks: a hand in each gesture of the
+    hand-pose library (``ghum_dr.prior.hand_poses``: from straight fingers, articulated ICP
+    often puts a curled finger into its neighbour's place), a head in the rest pose."""
     if prob.kind not in ("hand_l", "hand_r"):
         return [np.zeros(prob.n_dofs)]
+    from ghum_dr.prior.hand_poses import POSES
     from ghum_dr.world.poses import gesture_pose
 
     side = prob.kind[-1]
     return [np.clip(gesture_pose(name, side, skeleton=prob.model.skeleton), prob.lower, prob.upper)
-            for name in CLOSEUP_HAND_STARTS]
+            for name in POSES]
 
 
-def _principal_axis_rotations(source: np.ndarray, target: np.ndarray) -> list:
+def _screen_starts(prob: _Problem, rest: np.ndarray, thetas: list, keep: int) -> list:
+    """The ``keep`` poses of ``thetas`` whose region, moved onto the scan's centroid, has the
+    lowest truncated Chamfer (at ``gate_start``): a cheap ranking before rigid LM."""
+    if len(thetas) <= keep:
+        return list(thetas)
+    scores = []
+    for theta in thetas:
+        theta = np.clip(theta, prob.lower, prob.upper)
+        posed = prob.art.pose(rest, theta, np.zeros(3))
+        area = _vertex_areas(posed.vertices, prob.faces)[prob.region]
+        shift = prob.scan.points.mean(0) - np.average(posed.vertices[prob.region], axis=0, weights=area)
+        scores.append(_truncated_chamfer(prob, prob.art.pose(rest, theta, shift), prob.config.gate_start))
+    return [thetas[i] for i in np.argsort(scores)[:keep]]
+
+
+def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V,) a third of the area of the triangles around each vertex (m^2)."""
+    corners = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    return np.bincount(faces.ravel(), np.repeat(area / 3, 3), minlength=len(vertices))
+
+
+def _principal_axis_rotations(source: np.ndarray, target: np.ndarray, source_weights=None) -> list:
     """Rotations (3, 3) taking the principal axes of ``source`` points (N, 3) onto those of
     ``target`` (M, 3): the 4 proper sign choices, for the two orders of the minor axes
-    (their spread is often similar: a fist, a head) = 8 candidates."""
-    def axes(points):
-        _, vectors = np.linalg.eigh(np.cov((points - points.mean(0)).T))
+    (their spread is often similar: a fist, a head) = 8 candidates.
+
+    source_weights: (N,) e.g. vertex areas, so that a template whose vertices are denser
+    in places (GHUM's fingertips) has the axes of its surface, like the area-uniform scan
+    points; unweighted, GHUM's hand axes were off by 60-180 deg on a world close-up."""
+    def axes(points, weights):
+        _, vectors = np.linalg.eigh(np.cov(points.T, aweights=weights))
         return vectors[:, ::-1]                      # columns: major, middle, minor
 
-    a, b = axes(source), axes(target)
+    a, b = axes(source, source_weights), axes(target, None)
     out = []
     for order in ((0, 1, 2), (0, 2, 1)):
         for s0, s1 in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
