@@ -77,7 +77,7 @@ class ScanLandmarks:
                     b[order] = bary
                     out.surface.append((tri, b, np.asarray(point)))
                 else:
-                    (j0, j1), (w0, w1) = w.joint_ids[k], w.joint_w[k]
+                    (j0, j1), (_, w1) = w.joint_ids[k], w.joint_w[k]
                     out.joints.append((int(j0), np.asarray(point), int(j1), float(w1)))
                 if len(out) > n_before:
                     found = calibration.offset(name, entry["names"][k]) if calibration else None
