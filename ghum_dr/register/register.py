@@ -127,7 +127,7 @@ class RegisterConfig:
                                       # s000_02 at 26.9 mm, 3 starts 5.3 mm; mean 8.5 mm (session 6)
     hand_restart_iterations: int = 6  # finger LM iterations per restart of a body scan's hand
                                       # (0: no restarts; see _restart_hands)
-    hand_restart_starts: int = 3      # hand-pose library gestures refined per such hand (after screening)
+    hand_restart_starts: int = 3      # hand-pose library gestures refined per body-scan hand (after screening)
     closeup_starts: int = 3           # the same for a close-up without landmarks (principal-axis starts)
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
     seed: int = 0
@@ -636,7 +636,6 @@ def _initial_alignment(prob: _Problem, rest_fn, beta, history):
             theta[yaw_dof] = yaw * sign
             starts.append((theta, False))
     free = np.concatenate([root_dofs, s.n_dofs + np.arange(3)])
-    region = prob.region
     best = []
     for theta, articulated in starts:
         theta = np.clip(theta, prob.lower, prob.upper)
@@ -646,8 +645,7 @@ def _initial_alignment(prob: _Problem, rest_fn, beta, history):
             if articulated:
                 theta, translation = _landmark_pose(prob, rest, theta, translation)
         else:
-            area = _vertex_areas(posed.vertices, prob.faces)[region]
-            translation = prob.scan.points.mean(0) - np.average(posed.vertices[region], axis=0, weights=area)
+            translation = _to_scan_centroid(prob, posed)
         theta, translation, _ = _lm_pose(prob, rest_fn, theta, translation, beta, free, c.init_iterations,
                                          lambda it: c.gate_start * 2, False, None, [], "align")
         cost = _truncated_chamfer(prob, prob.art.pose(rest, theta, translation), c.gate_start)
@@ -789,11 +787,16 @@ def _screen_starts(prob: _Problem, rest: np.ndarray, thetas: list, keep: int) ->
     scores = []
     for theta in thetas:
         theta = np.clip(theta, prob.lower, prob.upper)
-        posed = prob.art.pose(rest, theta, np.zeros(3))
-        area = _vertex_areas(posed.vertices, prob.faces)[prob.region]
-        shift = prob.scan.points.mean(0) - np.average(posed.vertices[prob.region], axis=0, weights=area)
+        shift = _to_scan_centroid(prob, prob.art.pose(rest, theta, np.zeros(3)))
         scores.append(_truncated_chamfer(prob, prob.art.pose(rest, theta, shift), prob.config.gate_start))
     return [thetas[i] for i in np.argsort(scores)[:keep]]
+
+
+def _to_scan_centroid(prob: _Problem, posed: Posed) -> np.ndarray:
+    """(3,) translation taking the area-weighted centroid of the region's surface onto the
+    scan's (area-uniform) point centroid."""
+    area = _vertex_areas(posed.vertices, prob.faces)[prob.region]
+    return prob.scan.points.mean(0) - np.average(posed.vertices[prob.region], axis=0, weights=area)
 
 
 def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
