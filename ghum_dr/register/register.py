@@ -644,8 +644,10 @@ def _initial_alignment(prob: _Problem, rest_fn, beta, history):
             translation = (target - _landmark_points(prob, posed)).mean(0)
             if articulated:
                 theta, translation = _landmark_pose(prob, rest, theta, translation)
-        else:
+        elif prob.kind != "body":
             translation = _to_scan_centroid(prob, posed)
+        else:  # measured on close-ups only; a body without landmarks keeps the vertex centroid
+            translation = prob.scan.points.mean(0) - posed.vertices.mean(0)
         theta, translation, _ = _lm_pose(prob, rest_fn, theta, translation, beta, free, c.init_iterations,
                                          lambda it: c.gate_start * 2, False, None, [], "align")
         cost = _truncated_chamfer(prob, prob.art.pose(rest, theta, translation), c.gate_start)
