@@ -789,8 +789,11 @@ def _screen_starts(prob: _Problem, rest: np.ndarray, thetas: list, keep: int) ->
     scores = []
     for theta in thetas:
         theta = np.clip(theta, prob.lower, prob.upper)
-        shift = _to_scan_centroid(prob, prob.art.pose(rest, theta, np.zeros(3)))
-        scores.append(_truncated_chamfer(prob, prob.art.pose(rest, theta, shift), prob.config.gate_start))
+        posed = prob.art.pose(rest, theta, np.zeros(3))
+        shift = _to_scan_centroid(prob, posed)      # a translation only moves the posed mesh
+        moved = dataclasses.replace(posed, vertices=posed.vertices + shift, joints=posed.joints + shift,
+                                    translation=shift)
+        scores.append(_truncated_chamfer(prob, moved, prob.config.gate_start))
     return [thetas[i] for i in np.argsort(scores)[:keep]]
 
 
