@@ -728,9 +728,6 @@ def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, h
     it finds in fists and grasps are often wrong (on 3 world bodies whose hands it found,
     the restarts took the hand error from 6.4 / 5.8 / 8.6 to 3.8 / 5.5 / 1.9 mm).
     Returns theta (n_dofs,)."""
-    from ghum_dr.prior.hand_poses import POSES
-    from ghum_dr.world.poses import gesture_pose
-
     c, skeleton = prob.config, prob.model.skeleton
     gates = np.geomspace(0.04, c.gate_end, c.hand_restart_iterations)
     for side in "lr":
@@ -741,9 +738,9 @@ def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, h
             return _region_chamfer(prob, prob.art.pose(rest, th, translation), mask, c.gate_end)
 
         screened = []
-        for name in POSES:
+        for name, gesture in _library_hand_poses(prob, side).items():
             start = theta.copy()
-            start[dofs] = np.clip(gesture_pose(name, side, skeleton=skeleton), prob.lower, prob.upper)[dofs]
+            start[dofs] = gesture[dofs]
             screened.append((score(start), name, start))
         scored = [(score(theta), "stage 2", theta)]    # converged already: scored as it is
         for _, name, start in sorted(screened, key=lambda entry: entry[0])[:c.hand_restart_starts]:
@@ -773,12 +770,17 @@ def _closeup_hand_poses(prob: _Problem) -> list:
     often puts a curled finger into its neighbour's place), a head in the rest pose."""
     if prob.kind not in ("hand_l", "hand_r"):
         return [np.zeros(prob.n_dofs)]
+    return list(_library_hand_poses(prob, prob.kind[-1]).values())
+
+
+def _library_hand_poses(prob: _Problem, side: str) -> dict:
+    """{gesture name: theta (n_dofs,)} of the hand-pose library (``ghum_dr.prior.hand_poses``)
+    on hand ``side`` ('l' / 'r'), other angles zero, inside the joint limits."""
     from ghum_dr.prior.hand_poses import POSES
     from ghum_dr.world.poses import gesture_pose
 
-    side = prob.kind[-1]
-    return [np.clip(gesture_pose(name, side, skeleton=prob.model.skeleton), prob.lower, prob.upper)
-            for name in POSES]
+    return {name: np.clip(gesture_pose(name, side, skeleton=prob.model.skeleton), prob.lower, prob.upper)
+            for name in POSES}
 
 
 def _screen_starts(prob: _Problem, rest: np.ndarray, thetas: list, keep: int) -> list:
