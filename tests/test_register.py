@@ -164,3 +164,24 @@ def test_spiral_cameras_and_colourless_scan():
 def test_registration_refuses_a_model_with_learned_layers(ghum_trained):
     with pytest.raises(ValueError, match="ghum-artist"):
         register_scan(None, ghum_trained)
+
+
+@pytest.mark.slow
+def test_final_rounds_fit_the_surface_between_the_vertices(ghuml_artist):
+    """A smooth scan (the posed GHUML mesh Loop-subdivided twice) that the coarse template
+    can only approximate by flat triangles: with the template-to-scan term weakened in the
+    rounds at the last stiffness (``final_reverse_weight``), the triangles fit the surface
+    between the vertices instead of each vertex sitting on it (measured 0.498 -> 0.476 mm
+    ICP, 1.57 -> 1.49 mm vertex error)."""
+    _, vertices = posed_truth(ghuml_artist, pose_scale=0.1)
+    smooth = trimesh.Trimesh(*trimesh.remesh.subdivide_loop(vertices, np.asarray(ghuml_artist.faces), iterations=2),
+                             process=False)
+    points, face = trimesh.sample.sample_surface(smooth, 12000, seed=0)
+    scan = Scan(points, smooth.face_normals[face])
+    icp = {}
+    for weight in (0.5, 0.1):
+        config = RegisterConfig(sample_points=5000, param_iterations=10, acap_rounds=4,
+                                acap_stiffness=(1.0, 1e-2, 1e-4), final_reverse_weight=weight)
+        reg = register_scan(scan, ghuml_artist, config=config)
+        icp[weight] = registration_metrics(ghuml_artist, reg.vertices, points, vertices)["all"]["icp_mm"]
+    assert icp[0.1] < 0.97 * icp[0.5], icp

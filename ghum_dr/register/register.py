@@ -104,6 +104,11 @@ class RegisterConfig:
     robust_scale: float = 0.005       # Geman-McClure scale of ICP residuals (at least gate / 3)
     normal_agreement: float = 0.3     # min cos between scan and mesh normals (after stage 1)
     reverse_weight: float = 0.5       # template-to-scan term relative to scan-to-template
+    final_reverse_weight: float = 0.1  # the same in the ACAP rounds at the last stiffness: the reverse
+                                      # term holds each vertex on the scan's surface, so a coarse mesh
+                                      # keeps the chord error of its flat triangles (GHUML's body region
+                                      # floor, 0.89 mm); measured on noise-free GHUML posed bodies: ICP
+                                      # 0.846 / 0.832 -> 0.793 / 0.779 mm (docs/registration.md, session 9)
     landmark_weight: float = 1e-3     # per landmark (m^2), relative to the mean ICP residual^2;
                                       # annealed with (gate / gate_start)^2, x landmark_late in stage 3
     landmark_late: float = 0.01
@@ -186,8 +191,10 @@ class _Problem:
         return self.rng.choice(N, n, replace=False)
 
     # -- correspondences -> linear residual models --------------------------------------
-    def icp_rows(self, posed: Posed, ids: np.ndarray, gate: float, use_normals: bool):
-        """Residual rows of both ICP directions at the current pose.
+    def icp_rows(self, posed: Posed, ids: np.ndarray, gate: float, use_normals: bool,
+                 reverse_weight: float | None = None):
+        """Residual rows of both ICP directions at the current pose (``reverse_weight``:
+        the template-to-scan weight, ``config.reverse_weight`` if None).
 
         Returns (vertex ids (R, 3), bary (R, 3), normal (R, 3), target (R, 3), weight (R,)):
         residual_r = normal_r . (sum_c bary_rc X*[vid_rc] - target_r).
@@ -210,7 +217,8 @@ class _Problem:
         v = verts[ok_r]
         rev = (np.stack([v, v, v], 1), np.tile([1.0, 0.0, 0.0], (len(v), 1)), self.scan.normals[nn[ok_r]],
                self.scan.points[nn[ok_r]])
-        w_rev = np.full(len(v), c.reverse_weight / max(len(verts), 1))
+        reverse_weight = c.reverse_weight if reverse_weight is None else reverse_weight
+        w_rev = np.full(len(v), reverse_weight / max(len(verts), 1))
         rows = tuple(np.concatenate([a, b]) for a, b in zip(fwd, rev))
         weight = np.concatenate([w_fwd, w_rev])
         residual = self.icp_residuals(posed.vertices, rows)
@@ -559,13 +567,14 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     z = ACAP.identity(x0)
     A, rest = acap.split(z)
     for k in range(config.acap_rounds):
+        final = k >= len(config.acap_stiffness) - 1
         stiffness = config.acap_stiffness[min(k, len(config.acap_stiffness) - 1)]
         if kind != "body":
             stiffness = max(stiffness, config.closeup_stiffness_floor)
         last = k == config.acap_rounds - 1
         ids = prob.sample(None if last else config.sample_points)
         posed = prob.art.pose(rest, theta, translation)
-        rows = prob.icp_rows(posed, ids, config.gate_end, True)
+        rows = prob.icp_rows(posed, ids, config.gate_end, True, config.final_reverse_weight if final else None)
         z = _acap_step(prob, acap, z, posed, rows, stiffness, rest_prior)
         A, rest = acap.split(z)
         history.append({"stage": "acap", "iteration": k, "stiffness": stiffness,
