@@ -87,9 +87,11 @@ def test_scan_landmarks_round_trip(tmp_path):
 def test_hand_restart_curls_the_fingers_the_stage_2_fit_left_straight(ghuml_artist):
     """A body scan whose left hand points (index straight, the others curled) and right
     hand is relaxed, with the stage-2 pose right except for straight fingers (what
-    articulated ICP leaves when no hand landmarks are found): the finger restarts from the
-    screened hand-pose library bring the hands to the truth, also a hand with hand-detector
-    landmarks (they stay in the fit)."""
+    articulated ICP leaves when no hand landmarks are found) and a left wrist turned by
+    10 / 6 deg and its forearm twisted by 9 deg: the restarts from the screened hand-pose
+    library, with the wrist free, bring the hands to the truth (left hand 32.5 -> 0.9 mm;
+    15.0 mm with the fingers alone free), also a hand with hand-detector landmarks (they
+    stay in the fit)."""
     import trimesh
 
     from ghum_dr.register.register import _restart_hands
@@ -111,6 +113,8 @@ def test_hand_restart_curls_the_fingers_the_stage_2_fit_left_straight(ghuml_arti
     straight = theta.copy()
     fingers = {s: sk.group_dofs(f"hand_{s}") for s in "lr"}
     straight[np.concatenate(list(fingers.values()))] = 0.0
+    for joint, offset in (("wrist_l", [0.175, 0.1]), ("forearm_l", [0.15])):
+        straight[sk.dof_joint == sk.names.index(joint)] += offset
 
     def hand_error(th, side):
         mask = ghuml_artist.hand_l_mask if side == "l" else ghuml_artist.hand_r_mask
@@ -125,8 +129,8 @@ def test_hand_restart_curls_the_fingers_the_stage_2_fit_left_straight(ghuml_arti
 
     for side in "lr":
         starts = [h["start"] for h in history if h["side"] == side]
-        assert starts[0] == "stage 2" and len(starts) == 1 + RegisterConfig().hand_restart_starts
-        assert set(starts[1:]) <= set(POSES)
+        assert starts[0] == "stage 2" and starts[-1] == "stage 2 refined"
+        assert len(starts) == 2 + RegisterConfig().hand_restart_starts and set(starts[1:-1]) <= set(POSES)
     # a hand with detector landmarks (here 1 cm noisy finger joints) is restarted too, with
     # the landmarks in the fit: stage 2 may have left it wrong as well
     true_joints = prob.art.pose(rest, theta, translation).joints

@@ -727,20 +727,25 @@ CLOSEUP_RIGID_STARTS = 16  # close-up starts (finger pose x axis candidate) refi
 
 
 def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, history) -> np.ndarray:
-    """Finger angles of a body scan's hands: the stage-2 fingers, or one of the hand-pose
-    library's gestures (``ghum_dr.prior.hand_poses``) refined by finger-only LM (gate
-    annealed 4 cm -> ``gate_end``; landmarks stay in the fit), whichever has the lowest
-    hand-region truncated Chamfer. The library poses are screened unfitted by that score and
-    the best ``config.hand_restart_starts`` refined. Articulated ICP from straight fingers
-    rarely curls them (the scan's fingers lie beyond the gate, or a curled finger takes its
+    """Finger and wrist angles of a body scan's hands: the stage-2 hand or one of the
+    hand-pose library's gestures (``ghum_dr.prior.hand_poses``), each refined by LM on the
+    fingers, wrist and forearm twist (gate annealed 4 cm -> ``gate_end``; landmarks stay in
+    the fit), or the stage-2 hand as it is, whichever has the lowest hand-region truncated
+    Chamfer. The library poses are screened unfitted by that score and the best
+    ``config.hand_restart_starts`` refined. Articulated ICP from straight fingers rarely
+    curls them (the scan's fingers lie beyond the gate, or a curled finger takes its
     neighbour's place); MediaPipe often finds no hand in a full-body render, and the hands
     it finds in fists and grasps are often wrong (on 3 world bodies whose hands it found,
-    the restarts took the hand error from 6.4 / 5.8 / 8.6 to 3.8 / 5.5 / 1.9 mm).
+    the restarts took the hand error from 6.4 / 5.8 / 8.6 to 3.8 / 5.5 / 1.9 mm). A wrist
+    that stage 2 left turned goes with the fingers: freeing it took the small world's
+    crouch (s001_01) left hand from 58.7 to 2.5 mm (docs/registration.md, session 9).
     Returns theta (n_dofs,)."""
     c, skeleton = prob.config, prob.model.skeleton
     gates = np.geomspace(0.04, c.gate_end, c.hand_restart_iterations)
     for side in "lr":
         dofs = skeleton.group_dofs(f"hand_{side}")
+        wrist = [skeleton.names.index(f"{n}_{side}") for n in ("forearm", "wrist")]
+        fit_dofs = np.concatenate([np.flatnonzero(np.isin(skeleton.dof_joint, wrist)), dofs])
         mask = prob.model.hand_l_mask if side == "l" else prob.model.hand_r_mask
 
         def score(th):
@@ -752,8 +757,9 @@ def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, h
             start[dofs] = gesture[dofs]
             screened.append((score(start), name, start))
         scored = [(score(theta), "stage 2", theta)]    # converged already: scored as it is
-        for _, name, start in sorted(screened, key=lambda entry: entry[0])[:c.hand_restart_starts]:
-            fitted, _, _ = _lm_pose(prob, lambda b: rest, start, translation, beta, dofs,
+        starts = sorted(screened, key=lambda entry: entry[0])[:c.hand_restart_starts]
+        for _, name, start in starts + [(None, "stage 2 refined", theta)]:
+            fitted, _, _ = _lm_pose(prob, lambda b: rest, start, translation, beta, fit_dofs,
                                     c.hand_restart_iterations, lambda it: gates[it], True)
             scored.append((score(fitted), name, fitted))
         for value, name, _ in scored:
