@@ -88,10 +88,10 @@ def test_hand_restart_curls_the_fingers_the_stage_2_fit_left_straight(ghuml_arti
     """A body scan whose left hand points (index straight, the others curled) and right
     hand is relaxed, with the stage-2 pose right except for straight fingers (what
     articulated ICP leaves when no hand landmarks are found) and a left wrist turned by
-    10 / 6 deg and its forearm twisted by 9 deg: the restarts from the screened hand-pose
-    library, with the wrist free, bring the hands to the truth (left hand 32.5 -> 0.9 mm;
-    15.0 mm with the fingers alone free), also a hand with hand-detector landmarks (they
-    stay in the fit)."""
+    20 / 11 deg and its forearm twisted by 17 deg: the restarts from the hand-pose library,
+    with the wrist free and screened on the refined stage-2 wrist, bring the hands to the
+    truth (left hand 43.8 -> 0.8 mm; 27.1 mm with the fingers alone free, 5.8 mm screened
+    on the stage-2 wrist), also a hand with hand-detector landmarks (they stay in the fit)."""
     import trimesh
 
     from ghum_dr.register.register import _restart_hands
@@ -113,7 +113,7 @@ def test_hand_restart_curls_the_fingers_the_stage_2_fit_left_straight(ghuml_arti
     straight = theta.copy()
     fingers = {s: sk.group_dofs(f"hand_{s}") for s in "lr"}
     straight[np.concatenate(list(fingers.values()))] = 0.0
-    for joint, offset in (("wrist_l", [0.175, 0.1]), ("forearm_l", [0.15])):
+    for joint, offset in (("wrist_l", [0.35, 0.2]), ("forearm_l", [0.3])):
         straight[sk.dof_joint == sk.names.index(joint)] += offset
 
     def hand_error(th, side):
@@ -129,8 +129,8 @@ def test_hand_restart_curls_the_fingers_the_stage_2_fit_left_straight(ghuml_arti
 
     for side in "lr":
         starts = [h["start"] for h in history if h["side"] == side]
-        assert starts[0] == "stage 2" and starts[-1] == "stage 2 refined"
-        assert len(starts) == 2 + RegisterConfig().hand_restart_starts and set(starts[1:-1]) <= set(POSES)
+        assert starts[:2] == ["stage 2", "stage 2 refined"]
+        assert len(starts) == 2 + RegisterConfig().hand_restart_starts and set(starts[2:]) <= set(POSES)
     # a hand with detector landmarks (here 1 cm noisy finger joints) is restarted too, with
     # the landmarks in the fit: stage 2 may have left it wrong as well
     true_joints = prob.art.pose(rest, theta, translation).joints

@@ -727,18 +727,20 @@ CLOSEUP_RIGID_STARTS = 16  # close-up starts (finger pose x axis candidate) refi
 
 
 def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, history) -> np.ndarray:
-    """Finger and wrist angles of a body scan's hands: the stage-2 hand or one of the
-    hand-pose library's gestures (``ghum_dr.prior.hand_poses``), each refined by LM on the
-    fingers, wrist and forearm twist (gate annealed 4 cm -> ``gate_end``; landmarks stay in
-    the fit), or the stage-2 hand as it is, whichever has the lowest hand-region truncated
-    Chamfer. The library poses are screened unfitted by that score and the best
-    ``config.hand_restart_starts`` refined. Articulated ICP from straight fingers rarely
-    curls them (the scan's fingers lie beyond the gate, or a curled finger takes its
-    neighbour's place); MediaPipe often finds no hand in a full-body render, and the hands
+    """Finger and wrist angles of a body scan's hands: the stage-2 hand as it is, or
+    refined by LM on the fingers, wrist and forearm twist (gate annealed 4 cm ->
+    ``gate_end``; landmarks stay in the fit), or one of the hand-pose library's gestures
+    (``ghum_dr.prior.hand_poses``) on that refined wrist, refined the same way, whichever
+    has the lowest hand-region truncated Chamfer. The gestures are screened unfitted by
+    that score and the best ``config.hand_restart_starts`` refined. Articulated ICP from
+    straight fingers rarely curls them (the scan's fingers lie beyond the gate, or a curled
+    finger takes its neighbour's place); MediaPipe often finds no hand in a full-body render, and the hands
     it finds in fists and grasps are often wrong (on 3 world bodies whose hands it found,
     the restarts took the hand error from 6.4 / 5.8 / 8.6 to 3.8 / 5.5 / 1.9 mm). A wrist
     that stage 2 left turned goes with the fingers: freeing it took the small world's
-    crouch (s001_01) left hand from 58.7 to 2.5 mm (docs/registration.md, session 9).
+    crouch (s001_01) left hand from 58.7 to 2.5 mm (43.6 mm when screened on the refined
+    wrist), and screening on the refined wrist GHUM's noise-free s000_01 pinch from 10.2 to
+    1.4 mm (docs/registration.md, session 9).
     Returns theta (n_dofs,)."""
     c, skeleton = prob.config, prob.model.skeleton
     gates = np.geomspace(0.04, c.gate_end, c.hand_restart_iterations)
@@ -751,16 +753,19 @@ def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, h
         def score(th):
             return _region_chamfer(prob, prob.art.pose(rest, th, translation), mask, c.gate_end)
 
+        def refine(start):
+            return _lm_pose(prob, lambda b: rest, start, translation, beta, fit_dofs,
+                            c.hand_restart_iterations, lambda it: gates[it], True)[0]
+
+        refined = refine(theta)
+        scored = [(score(theta), "stage 2", theta), (score(refined), "stage 2 refined", refined)]
         screened = []
         for name, gesture in _library_hand_poses(prob, side).items():
-            start = theta.copy()
+            start = refined.copy()      # on the refined wrist: a turned one misranks the gestures
             start[dofs] = gesture[dofs]
             screened.append((score(start), name, start))
-        scored = [(score(theta), "stage 2", theta)]    # converged already: scored as it is
-        starts = sorted(screened, key=lambda entry: entry[0])[:c.hand_restart_starts]
-        for _, name, start in starts + [(None, "stage 2 refined", theta)]:
-            fitted, _, _ = _lm_pose(prob, lambda b: rest, start, translation, beta, fit_dofs,
-                                    c.hand_restart_iterations, lambda it: gates[it], True)
+        for _, name, start in sorted(screened, key=lambda entry: entry[0])[:c.hand_restart_starts]:
+            fitted = refine(start)
             scored.append((score(fitted), name, fitted))
         for value, name, _ in scored:
             history.append({"stage": "hand_restart", "side": side, "start": name, "chamfer": value})
