@@ -732,15 +732,16 @@ def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, h
     ``gate_end``; landmarks stay in the fit), or one of the hand-pose library's gestures
     (``ghum_dr.prior.hand_poses``) on that refined wrist, refined the same way, whichever
     has the lowest hand-region truncated Chamfer. The gestures are screened unfitted by
-    that score and the best ``config.hand_restart_starts`` refined. Articulated ICP from
-    straight fingers rarely curls them (the scan's fingers lie beyond the gate, or a curled
-    finger takes its neighbour's place); MediaPipe often finds no hand in a full-body render, and the hands
-    it finds in fists and grasps are often wrong (on 3 world bodies whose hands it found,
-    the restarts took the hand error from 6.4 / 5.8 / 8.6 to 3.8 / 5.5 / 1.9 mm). A wrist
-    that stage 2 left turned goes with the fingers: freeing it took the small world's
-    crouch (s001_01) left hand from 58.7 to 2.5 mm (43.6 mm when screened on the refined
-    wrist), and screening on the refined wrist GHUM's noise-free s000_01 pinch from 10.2 to
-    1.4 mm (docs/registration.md, session 9).
+    that score and the best ``config.hand_restart_starts`` refined.
+
+    Articulated ICP from straight fingers rarely curls them (the scan's fingers lie beyond
+    the gate, or a curled finger takes its neighbour's place); MediaPipe often finds no
+    hand in a full-body render, and the hands it finds in fists and grasps are often wrong
+    (on 3 world bodies whose hands it found, the restarts took the hand error from 6.4 /
+    5.8 / 8.6 to 3.8 / 5.5 / 1.9 mm). A wrist that stage 2 left turned misranks the
+    gestures: screened on the refined wrist, GHUM's noise-free s000_01 pinch went from
+    10.2 to 1.4 mm (the small world's crouch s001_01 lost: its left hand 2.5 -> 43.6 mm;
+    docs/registration.md, session 9).
     Returns theta (n_dofs,)."""
     c, skeleton = prob.config, prob.model.skeleton
     gates = np.geomspace(0.04, c.gate_end, c.hand_restart_iterations)
