@@ -567,8 +567,9 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     z = ACAP.identity(x0)
     A, rest = acap.split(z)
     for k in range(config.acap_rounds):
-        final = k >= len(config.acap_stiffness) - 1
-        stiffness = config.acap_stiffness[min(k, len(config.acap_stiffness) - 1)]
+        step = min(k, len(config.acap_stiffness) - 1)
+        final = step == len(config.acap_stiffness) - 1      # the rounds at the last stiffness
+        stiffness = config.acap_stiffness[step]
         if kind != "body":
             stiffness = max(stiffness, config.closeup_stiffness_floor)
         last = k == config.acap_rounds - 1
