@@ -91,7 +91,9 @@ def test_hand_restart_curls_the_fingers_the_stage_2_fit_left_straight(ghuml_arti
     20 / 11 deg and its forearm twisted by 17 deg: the restarts from the hand-pose library,
     with the wrist free and screened on the refined stage-2 wrist, bring the hands to the
     truth (left hand 43.8 -> 0.8 mm; 27.1 mm with the fingers alone free, 5.8 mm screened
-    on the stage-2 wrist), also a hand with hand-detector landmarks (they stay in the fit)."""
+    on the stage-2 wrist), also a hand with hand-detector landmarks: 1 cm noisy ones are
+    kept, the straight hand's (as MediaPipe reports some fists) are kept out of the fits and
+    dropped (in the fits they hold the hand straight, 43.6 mm off)."""
     import trimesh
 
     from ghum_dr.register.register import _restart_hands
@@ -128,14 +130,97 @@ def test_hand_restart_curls_the_fingers_the_stage_2_fit_left_straight(ghuml_arti
     from ghum_dr.prior.hand_poses import POSES
 
     for side in "lr":
-        starts = [h["start"] for h in history if h["side"] == side]
+        starts = [h["start"] for h in history if h["stage"] == "hand_restart" and h["side"] == side]
         assert starts[:2] == ["stage 2", "stage 2 refined"]
         assert len(starts) == 2 + RegisterConfig().hand_restart_starts and set(starts[2:]) <= set(POSES)
-    # a hand with detector landmarks (here 1 cm noisy finger joints) is restarted too, with
-    # the landmarks in the fit: stage 2 may have left it wrong as well
+    # a hand with detector landmarks is restarted too, the fingers' landmarks out of the
+    # fits (stage 2 may have left it wrong as well); 1 cm noisy ones are kept afterwards
     true_joints = prob.art.pose(rest, theta, translation).joints
     noise = np.random.default_rng(0).normal(scale=0.01 / np.sqrt(3), size=true_joints.shape)
     finger_joints = sorted(set(sk.dof_joint[fingers["l"]].tolist()))
-    prob.landmarks = Landmarks(joints=[(j, true_joints[j] + noise[j]) for j in finger_joints])
-    restarted = _restart_hands(prob, rest, straight, translation, np.zeros(ghuml_artist.n_shape), [])
+    wrist = (sk.index("wrist_l"), true_joints[sk.index("wrist_l")])
+    prob.landmarks = Landmarks(joints=[(j, true_joints[j] + noise[j]) for j in finger_joints] + [wrist])
+    history = []
+    restarted = _restart_hands(prob, rest, straight, translation, np.zeros(ghuml_artist.n_shape), history)
     assert hand_error(restarted, "l") < 0.004, hand_error(restarted, "l")
+    kept = {h["side"]: h for h in history if h["stage"] == "finger_landmarks"}
+    assert kept["l"]["dropped"] == 0 and len(prob.landmarks) == len(finger_joints) + 1
+    # MediaPipe's fingers in a fist can be centimetres off (here: the straight hand's): they
+    # do not hold the hand open, and those more than 2 cm from its result are dropped
+    straight_joints = prob.art.pose(rest, straight, translation).joints
+    prob.landmarks = Landmarks(joints=[(j, straight_joints[j]) for j in finger_joints] + [wrist])
+    history = []
+    restarted = _restart_hands(prob, rest, straight, translation, np.zeros(ghuml_artist.n_shape), history)
+    assert hand_error(restarted, "l") < 0.004, hand_error(restarted, "l")
+    dropped = {h["side"]: h["dropped"] for h in history if h["stage"] == "finger_landmarks"}
+    assert dropped["l"] >= 6 and len(prob.landmarks) == len(finger_joints) + 1 - dropped["l"]
+    residual = np.linalg.norm(prob.landmark_residuals(prob.art.pose(rest, restarted, translation)).reshape(-1, 3), axis=1)
+    assert residual.max() <= RegisterConfig().finger_landmark_gate
+
+
+def _posed_scan(model, theta, translation, n_points=60000):
+    """(prob with a surface-sampled scan of ``model`` posed at theta, rest vertices)."""
+    import trimesh
+
+    rest = np.asarray(model.rest_vertices, np.float64)
+    posed = _Problem(model, prepare_scan(Scan(rest + [0, 1, 0]))[0], "body", None, RegisterConfig()).art.pose(
+        rest, theta, translation)
+    mesh = trimesh.Trimesh(posed.vertices, model.faces, process=False)
+    points, face = trimesh.sample.sample_surface(mesh, n_points, seed=1)
+    return prepare_scan(Scan(points, mesh.face_normals[face]))[0], rest, posed
+
+
+def test_finger_coupling_rows_and_gradient(ghuml_artist):
+    """Each coupling row is DIP - 2/3 PIP of one finger (zero for a hand that obeys the
+    rule), and the LM gradient with the coupling on matches central finite differences of
+    the registration cost over the fingers and the wrist."""
+    from ghum_dr.register.register import DIP_PIP_RATIO, _pose_system, finger_coupling
+    from ghum_dr.world.poses import gesture_pose
+
+    sk = ghuml_artist.skeleton
+    C = finger_coupling(sk)
+    assert C.shape == (8, sk.n_dofs) and ((C != 0).sum(1) == 2).all()
+    obeying = np.zeros(sk.n_dofs)
+    for side in "lr":
+        for finger in ("index", "middle", "ring", "pinky"):
+            obeying[sk.dof_index(f"{finger}_2_{side}", "x")] = -0.9
+            obeying[sk.dof_index(f"{finger}_3_{side}", "x")] = -0.9 * DIP_PIP_RATIO
+    np.testing.assert_allclose(C @ obeying, 0.0, atol=1e-12)
+    assert np.abs(C @ gesture_pose("fist", "l", skeleton=sk)).max() > 0.05   # the library's fist does not
+
+    theta = np.clip(gesture_pose("relaxed", "l", skeleton=sk), *ghuml_artist.joint_limits)
+    translation = np.array([0.0, 0.9, 0.0])
+    scan, rest, _ = _posed_scan(ghuml_artist, theta, translation, 20000)
+    prob = _Problem(ghuml_artist, scan, "body", None, RegisterConfig(finger_coupling=1e-3))
+    start = theta + np.random.default_rng(0).normal(scale=0.1, size=len(theta)) * np.isin(
+        np.arange(len(theta)), sk.group_dofs("hand_l"))
+    posed = prob.art.pose(rest, start, translation)
+    rows = prob.icp_rows(posed, prob.sample(None), 0.05, False)
+    free = np.concatenate([np.flatnonzero(sk.dof_joint == sk.index("wrist_l")), sk.group_dofs("hand_l")])
+    _, g = _pose_system(prob, rest, posed, rows, free, np.zeros(ghuml_artist.n_shape))
+
+    def cost(th):
+        return prob.cost(prob.art.pose(rest, th, translation), rows, th)
+
+    eps = 1e-6
+    fd = np.array([(cost(start + eps * np.eye(len(start))[k]) - cost(start - eps * np.eye(len(start))[k])) / (2 * eps)
+                   for k in free])
+    np.testing.assert_allclose(2 * g, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+
+
+def test_vertices_behind_the_scan_surface_are_hidden(ghuml_artist):
+    """A template vertex 1 cm behind the scan's surface (inside the body) is hidden and gets
+    no template -> scan row; 1 mm behind (noise) or 1 cm in front it is not hidden."""
+    import trimesh
+
+    scan, rest, posed = _posed_scan(ghuml_artist, np.zeros(ghuml_artist.skeleton.n_dofs), np.zeros(3))
+    prob = _Problem(ghuml_artist, scan, "body", None, RegisterConfig())
+    normals = trimesh.Trimesh(posed.vertices, ghuml_artist.faces, process=False).vertex_normals
+    torso = np.flatnonzero(np.array(ghuml_artist.part_names)[ghuml_artist.part_labels] == "abdomen")[:200]
+    for depth, hidden in ((-0.01, True), (-0.001, False), (0.01, False)):
+        moved = posed.vertices[torso] + depth * normals[torso]
+        found = prob.hidden(moved, prob.scan_tree.query(moved)[1])
+        assert found.mean() > 0.9 if hidden else found.mean() < 0.1, (depth, found.mean())
+    inside = posed.vertices[torso] - 0.01 * normals[torso]
+    off = _Problem(ghuml_artist, scan, "body", None, RegisterConfig(hidden_depth=0.0))
+    assert not off.hidden(inside, off.scan_tree.query(inside)[1]).any()     # hidden_depth=0: nothing hidden

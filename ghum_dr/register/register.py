@@ -21,7 +21,10 @@ Data terms (eq. 2): point-to-plane residuals ``n . (B_i(X*) - Y_i)`` from scan p
 their closest points on the posed mesh (n: mesh normal there), plus the reverse direction
 (template vertices to their nearest scan point, scan normal) which keeps unscanned-looking
 regions such as fingers from being ignored; both gated by distance (annealed) and normal
-agreement, with Geman-McClure reweighting. Landmarks: surface points (triangle +
+agreement, with Geman-McClure reweighting; template vertices deeper than ``hidden_depth``
+behind the scan's surface (the fingers inside a fist) get no reverse row, since no scanner
+sees them. The fingers' distal joints are held near 2/3 of their middle joints' flexion
+(``finger_coupling``). Landmarks: surface points (triangle +
 barycentric, 3D target) and joints (joint index, 3D target: eq. 3 with the posed joint
 centres). Posed-scan registration (supp. 1.2) passes ``rest_prior`` — an L2 pull of X-bar
 towards the subject's rest shape, which is then also the ACAP reference.
@@ -43,6 +46,9 @@ from ghum_dr.register.closest import MeshIndex, vertex_normals
 from ghum_dr.register.scan import Scan, prepare_scan
 
 REGIONS = ("body", "head", "hand_l", "hand_r")
+# A finger's distal joint (DIP) flexes about 2/3 as far as its middle joint (PIP): one
+# tendon drives both (the rule of Rijpkema & Girard, SIGGRAPH 1991)
+DIP_PIP_RATIO = 2.0 / 3.0
 
 
 @dataclasses.dataclass
@@ -109,12 +115,16 @@ class RegisterConfig:
                                       # keeps the chord error of its flat triangles (GHUML's body region
                                       # floor, 0.89 mm); measured on noise-free GHUML posed bodies: ICP
                                       # 0.846 / 0.832 -> 0.793 / 0.779 mm (docs/registration.md, session 9)
+    hidden_depth: float = 0.003       # template vertices this far (m) behind the surface at their nearest scan
+                                      # point are hidden (inside a fist), not missing: no template -> scan row
     landmark_weight: float = 1e-3     # per landmark (m^2), relative to the mean ICP residual^2;
                                       # annealed with (gate / gate_start)^2, x landmark_late in stage 3
     landmark_late: float = 0.01
     landmark_robust: float = 0.04     # Geman-McClure scale (m) of the landmark-only pose start
     landmark_pose_prior: float = 1e-4  # its L2 on non-root angles, m^2 / rad^2
     landmark_outlier: float = 0.08    # landmarks this far (m) from the aligned model are dropped
+    finger_landmark_gate: float = 0.02  # finger landmarks this far (m) from the hand restarts' result are
+                                      # dropped (the restarts fit the fingers to the scan alone)
     pose_prior: float = 1e-8          # weak L2 on theta, rad^-2 (relative to the mean ICP residual^2, m^2)
     shape_prior: float = 1e-8         # L2 on beta_b (same scale)
     acap_weights: tuple = (1.0, 1.0, 1.0)   # (eq. 4, eq. 5, eq. 6) before scaling by edge length
@@ -134,6 +144,8 @@ class RegisterConfig:
                                       # (0: no restarts; see _restart_hands)
     hand_restart_starts: int = 3      # hand-pose library gestures refined per body-scan hand (after screening)
     closeup_starts: int = 3           # the same for a close-up without landmarks (principal-axis starts)
+    finger_coupling: float = 1e-6     # L2 on each finger's DIP - DIP_PIP_RATIO * PIP flexion, rad^-2 (same
+                                      # scale as pose_prior): holds the joints of fingers the scan hides
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
     seed: int = 0
 
@@ -182,6 +194,7 @@ class _Problem:
         self.lower, self.upper = model.joint_limits
         # regions a close-up does not see keep the template's reverse term off
         self.region = _region_mask(model, kind)
+        self.coupling = np.pad(finger_coupling(model.skeleton), ((0, 0), (0, 3)))   # over [theta, translation]
         self.landmark_scale = config.landmark_weight   # current landmark weight (annealed)
 
     def sample(self, n: int | None) -> np.ndarray:
@@ -211,7 +224,7 @@ class _Problem:
         verts = np.flatnonzero(self.region)
         dist, nn = self.scan_tree.query(posed.vertices[verts])
         normals = vertex_normals(posed.vertices, self.faces)[verts]
-        ok_r = dist < gate
+        ok_r = (dist < gate) & ~self.hidden(posed.vertices[verts], nn)
         if use_normals:
             ok_r &= (normals * self.scan.normals[nn]).sum(1) > c.normal_agreement
         v = verts[ok_r]
@@ -224,6 +237,15 @@ class _Problem:
         residual = self.icp_residuals(posed.vertices, rows)
         weight = weight * _geman_mcclure(residual, max(c.robust_scale, gate / 3))
         return rows + (weight,)
+
+    def hidden(self, vertices: np.ndarray, nearest: np.ndarray) -> np.ndarray:
+        """(n,) bool: ``vertices`` (n, 3) lying more than ``config.hidden_depth`` behind the
+        scan's surface at their nearest scan points ``nearest`` (n,). A scanner sees no
+        surface there (the fingers inside a fist), so no scan point is missing for them."""
+        if self.config.hidden_depth <= 0:
+            return np.zeros(len(vertices), bool)
+        depth = ((vertices - self.scan.points[nearest]) * self.scan.normals[nearest]).sum(1)
+        return depth < -self.config.hidden_depth
 
     @staticmethod
     def icp_residuals(vertices, rows):
@@ -244,6 +266,7 @@ class _Problem:
         total = float(np.sum(rows[4] * r ** 2))
         total += self.landmark_scale * _icp_scale(rows) * float(np.sum(self.landmark_residuals(posed) ** 2))
         total += c.pose_prior * _icp_scale(rows) * float(np.sum(theta[self._prior_dofs()] ** 2))
+        total += c.finger_coupling * _icp_scale(rows) * float(np.sum((self.coupling[:, :self.n_dofs] @ theta) ** 2))
         if beta is not None:
             total += c.shape_prior * _icp_scale(rows) * float(np.sum(beta ** 2))
         return total
@@ -311,7 +334,27 @@ def _pose_system(prob: _Problem, rest, posed: Posed, rows, free: np.ndarray, bet
     if shape_basis is not None:
         prior[n_pose:] = c.shape_prior * scale
         current = np.concatenate([current, beta])
-    return H + np.diag(prior), g + prior * current
+    H, g = H + np.diag(prior), g + prior * current
+    if c.finger_coupling > 0:
+        C = prob.coupling[:, free]
+        w = c.finger_coupling * scale
+        H[:n_pose, :n_pose] += w * C.T @ C
+        g[:n_pose] += w * C.T @ (prob.coupling @ np.concatenate([posed.theta, posed.translation]))
+    return H, g
+
+
+def finger_coupling(skeleton) -> np.ndarray:
+    """(8, n_dofs) C: ``(C @ theta)_k`` is the DIP flexion minus ``DIP_PIP_RATIO`` times the
+    PIP flexion (x angles, radians) of finger k (index to pinky, left then right hand;
+    the thumb's joints are not coupled this way)."""
+    rows = []
+    for side in "lr":
+        for finger in ("index", "middle", "ring", "pinky"):
+            row = np.zeros(skeleton.n_dofs)
+            row[skeleton.dof_index(f"{finger}_3_{side}", "x")] = 1.0
+            row[skeleton.dof_index(f"{finger}_2_{side}", "x")] = -DIP_PIP_RATIO
+            rows.append(row)
+    return np.array(rows)
 
 
 def _shape_jacobian(prob: _Problem, posed: Posed, basis: np.ndarray) -> np.ndarray:
@@ -555,6 +598,7 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     if kind == "body" and config.hand_restart_iterations > 0:
         t0 = time.perf_counter()
         theta = _restart_hands(prob, x0, theta, translation, beta, history)
+        n_dropped += sum(h["dropped"] for h in history if h["stage"] == "finger_landmarks")
         timings["hands_s"] = time.perf_counter() - t0
 
     # Stage 3: free-form ACAP rounds alternated with pose updates
@@ -743,7 +787,11 @@ def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, h
     gestures: screened on the refined wrist, GHUM's noise-free s000_01 pinch went from
     10.2 to 1.4 mm (the small world's crouch s001_01 lost: its left hand 2.5 -> 43.6 mm;
     docs/registration.md, session 9).
-    Returns theta (n_dofs,)."""
+
+    The hand's finger landmarks stay out of these fits: MediaPipe's fingers in a fist
+    were 2-11 cm off on GHUM's noise-free s000_02 and pulled every candidate open. After
+    the choice, those farther than ``config.finger_landmark_gate`` from it are dropped from
+    ``prob.landmarks`` (history: stage "finger_landmarks"). Returns theta (n_dofs,)."""
     c, skeleton = prob.config, prob.model.skeleton
     gates = np.geomspace(0.04, c.gate_end, c.hand_restart_iterations)
     for side in "lr":
@@ -759,6 +807,9 @@ def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, h
             return _lm_pose(prob, lambda b: rest, start, translation, beta, fit_dofs,
                             c.hand_restart_iterations, lambda it: gates[it], True)[0]
 
+        everything = prob.landmarks
+        on_fingers = _finger_landmarks(prob, side)
+        prob.landmarks = everything.subset(~on_fingers)   # MediaPipe's fingers in a fist are often far off
         refined = refine(theta)
         scored = [(score(theta), "stage 2", theta), (score(refined), "stage 2 refined", refined)]
         screened = []
@@ -772,7 +823,31 @@ def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, h
         for value, name, _ in scored:
             history.append({"stage": "hand_restart", "side": side, "start": name, "chamfer": value})
         theta = min(scored, key=lambda entry: entry[0])[2]
+        prob.landmarks = everything
+        dropped = drop_finger_landmarks(prob, prob.art.pose(rest, theta, translation), on_fingers)
+        history.append({"stage": "finger_landmarks", "side": side, "kept": int(on_fingers.sum()) - dropped,
+                        "dropped": dropped})
     return theta
+
+
+def _finger_landmarks(prob: _Problem, side: str) -> np.ndarray:
+    """(L,) bool: the landmarks on hand ``side``'s fingers (joint landmarks of its finger
+    joints, surface landmarks on its region; the wrist is not a finger joint)."""
+    skeleton = prob.model.skeleton
+    fingers = np.unique(skeleton.dof_joint[skeleton.group_dofs(f"hand_{side}")])
+    mask = prob.model.hand_l_mask if side == "l" else prob.model.hand_r_mask
+    surface = [bool(mask[prob.faces[t]].all()) for t, _, _ in prob.landmarks.surface]
+    joints = [entry[0] in fingers or (len(entry) == 4 and entry[2] in fingers) for entry in prob.landmarks.joints]
+    return np.array(surface + joints, bool)
+
+
+def drop_finger_landmarks(prob: _Problem, posed: Posed, on_fingers: np.ndarray) -> int:
+    """Drop the finger landmarks (``on_fingers`` (L,) bool) farther than
+    ``config.finger_landmark_gate`` from ``posed``; returns how many."""
+    far = np.linalg.norm(prob.landmark_residuals(posed).reshape(-1, 3), axis=1) > prob.config.finger_landmark_gate
+    drop = on_fingers & far
+    prob.landmarks = prob.landmarks.subset(~drop)
+    return int(drop.sum())
 
 
 def _region_chamfer(prob: _Problem, posed: Posed, mask: np.ndarray, gate: float) -> float:
@@ -781,8 +856,9 @@ def _region_chamfer(prob: _Problem, posed: Posed, mask: np.ndarray, gate: float)
     vertices = posed.vertices[mask]
     lo, hi = vertices.min(0) - gate, vertices.max(0) + gate
     near = np.flatnonzero(((prob.scan.points >= lo) & (prob.scan.points <= hi)).all(1))
-    d_rev = np.minimum(prob.scan_tree.query(vertices)[0], gate)
-    d_fwd = np.minimum(cKDTree(posed.vertices).query(prob.scan.points[near])[0], gate) if len(near) else np.zeros(1)
+    d_rev, nearest = prob.scan_tree.query(vertices)
+    d_rev = np.where(prob.hidden(vertices, nearest), 0.0, np.minimum(d_rev, gate))
+    d_fwd = np.minimum(prob.index.query(prob.scan.points[near], posed.vertices).distance, gate) if len(near) else np.zeros(1)
     return float(np.mean(d_fwd ** 2) + np.mean(d_rev ** 2))
 
 
