@@ -595,10 +595,15 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     _, theta, translation, beta, prob.landmarks, n_dropped = best
     x0 = rest_of(beta) if rest_prior is None else np.asarray(rest_prior, np.float64)
     timings["param_s"] = time.perf_counter() - t0
+    acap_free = free
     if kind == "body" and config.hand_restart_iterations > 0:
         t0 = time.perf_counter()
         theta = _restart_hands(prob, x0, theta, translation, beta, history)
         n_dropped += sum(h["dropped"] for h in history if h["stage"] == "finger_landmarks")
+        # the fingers the restarts chose stay: with the rest shape deforming under them, the
+        # ACAP rounds' pose updates traded middle-joint for knuckle flexion (fists 15 deg open)
+        fingers = np.concatenate([model.skeleton.group_dofs(f"hand_{side}") for side in "lr"])
+        acap_free = np.setdiff1d(free, fingers)
         timings["hands_s"] = time.perf_counter() - t0
 
     # Stage 3: free-form ACAP rounds alternated with pose updates
@@ -624,7 +629,7 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
         A, rest = acap.split(z)
         history.append({"stage": "acap", "iteration": k, "stiffness": stiffness,
                         "acap_energy": acap.energy(z), "n_rows": int(len(rows[0]))})
-        theta, translation, _ = _lm_pose(prob, lambda b: rest, theta, translation, beta, free,
+        theta, translation, _ = _lm_pose(prob, lambda b: rest, theta, translation, beta, acap_free,
                                          config.acap_pose_iterations, lambda it: config.gate_end, True, None,
                                          history, "acap_pose")
     timings["acap_s"] = time.perf_counter() - t0
