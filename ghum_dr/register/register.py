@@ -196,9 +196,6 @@ class _Problem:
         self.region = _region_mask(model, kind)
         self.coupling = np.pad(finger_coupling(model.skeleton), ((0, 0), (0, 3)))   # over [theta, translation]
         self.landmark_scale = config.landmark_weight   # current landmark weight (annealed)
-        # set once the parametric fit is done: only then does "behind the scan's surface" mean
-        # hidden (before, a misplaced limb can lie inside the scanned body)
-        self.fitted = False
 
     def sample(self, n: int | None) -> np.ndarray:
         N = len(self.scan.points)
@@ -227,9 +224,7 @@ class _Problem:
         verts = np.flatnonzero(self.region)
         dist, nn = self.scan_tree.query(posed.vertices[verts])
         normals = vertex_normals(posed.vertices, self.faces)[verts]
-        ok_r = dist < gate
-        if self.fitted:
-            ok_r &= ~self.hidden(posed.vertices[verts], nn)
+        ok_r = (dist < gate) & ~self.hidden(posed.vertices[verts], nn)
         if use_normals:
             ok_r &= (normals * self.scan.normals[nn]).sum(1) > c.normal_agreement
         v = verts[ok_r]
@@ -601,7 +596,6 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     x0 = rest_of(beta) if rest_prior is None else np.asarray(rest_prior, np.float64)
     timings["param_s"] = time.perf_counter() - t0
     acap_free = free
-    prob.fitted = True
     if kind == "body" and config.hand_restart_iterations > 0:
         t0 = time.perf_counter()
         theta = _restart_hands(prob, x0, theta, translation, beta, history)
