@@ -1,5 +1,7 @@
 """Robust registration starts: landmark-driven articulated pose, landmark outlier rejection,
 head-scan unit estimation, landmark JSON round trip."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -224,3 +226,9 @@ def test_vertices_behind_the_scan_surface_are_hidden(ghuml_artist):
     inside = posed.vertices[torso] - 0.01 * normals[torso]
     off = _Problem(ghuml_artist, scan, "body", None, RegisterConfig(hidden_depth=0.0))
     assert not off.hidden(inside, off.scan_tree.query(inside)[1]).any()     # hidden_depth=0: nothing hidden
+    sunk = posed.vertices.copy()
+    sunk[torso] = inside
+    sunk_posed = dataclasses.replace(posed, vertices=sunk)
+    ids = np.arange(len(scan.points))
+    kept, without_rule = (len(p.icp_rows(sunk_posed, ids, 0.05, False)[0]) for p in (prob, off))
+    assert without_rule - kept > 0.9 * len(torso), (without_rule, kept)
