@@ -347,9 +347,11 @@ def finger_coupling(skeleton) -> np.ndarray:
     """(8, n_dofs) C: ``(C @ theta)_k`` is the DIP flexion minus ``DIP_PIP_RATIO`` times the
     PIP flexion (x angles, radians) of finger k (index to pinky, left then right hand;
     the thumb's joints are not coupled this way)."""
+    from ghum_dr.prior.hand_poses import FINGERS
+
     rows = []
     for side in "lr":
-        for finger in ("index", "middle", "ring", "pinky"):
+        for finger in FINGERS:
             row = np.zeros(skeleton.n_dofs)
             row[skeleton.dof_index(f"{finger}_3_{side}", "x")] = 1.0
             row[skeleton.dof_index(f"{finger}_2_{side}", "x")] = -DIP_PIP_RATIO
@@ -856,8 +858,9 @@ def drop_finger_landmarks(prob: _Problem, posed: Posed, on_fingers: np.ndarray) 
 
 
 def _region_chamfer(prob: _Problem, posed: Posed, mask: np.ndarray, gate: float) -> float:
-    """:func:`_truncated_chamfer` of one template region (a hand): its vertices to the scan,
-    and the scan points within ``gate`` of its bounding box to the whole template."""
+    """:func:`_truncated_chamfer` of one template region (a hand): its vertices to the scan
+    (hidden ones, see :meth:`_Problem.hidden`, count 0), and the scan points within
+    ``gate`` of its bounding box to the whole template's surface."""
     vertices = posed.vertices[mask]
     lo, hi = vertices.min(0) - gate, vertices.max(0) + gate
     near = np.flatnonzero(((prob.scan.points >= lo) & (prob.scan.points <= hi)).all(1))
