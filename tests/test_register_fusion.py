@@ -227,9 +227,10 @@ def test_posed_registration_with_rest_prior_beats_without(ghuml_artist, subject)
     plain = register_scan(scan, m, config=config.register)
     prior = register_posed(scan, m, subject["fused"], config=config)
     err = lambda r, k: 1000 * np.linalg.norm(r.vertices - truth, axis=1)[masks[k]].mean()  # noqa: E731
-    # measured (mm): all 7.94 -> 4.59, body 2.33 -> 0.79, head 2.37 -> 1.93, hands 27.1 -> 16.1
-    # (the right hand's fingers are mis-posed either way: 38 -> 30)
-    for region, factor in (("all", 0.7), ("body", 0.5), ("head", 0.9), ("hands", 0.8)):
+    # measured (mm, without -> with the prior): all 4.83 -> 1.59, body 1.29 -> 0.75, head
+    # 1.90 -> 1.76, hands 16.1 -> 3.2 (session 9, before the hidden-vertex rule and the
+    # finger changes: all 7.94 -> 4.59, body 2.33 -> 0.79)
+    for region, factor in (("all", 0.5), ("body", 0.7), ("head", 0.97), ("hands", 0.5)):
         assert err(prior, region) < factor * err(plain, region), (region, err(plain, region), err(prior, region))
     with pytest.raises(FusionError, match="rest shape is for"):
         register_posed(scan, m, dataclasses.replace(subject["fused"], model="ghum"), config=config)
