@@ -781,7 +781,7 @@ CLOSEUP_RIGID_STARTS = 16  # close-up starts (finger pose x axis candidate) refi
 def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, history) -> np.ndarray:
     """Finger and wrist angles of a body scan's hands: the stage-2 hand as it is, or
     refined by LM on the fingers, wrist and forearm twist (gate annealed 4 cm ->
-    ``gate_end``; landmarks stay in the fit), or one of the hand-pose library's gestures
+    ``gate_end``; the other landmarks stay in the fit), or one of the hand-pose library's gestures
     (``ghum_dr.prior.hand_poses``) on that refined wrist, refined the same way, whichever
     has the lowest hand-region truncated Chamfer. The gestures are screened unfitted by
     that score and the best ``config.hand_restart_starts`` refined.
