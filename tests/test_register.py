@@ -185,3 +185,58 @@ def test_final_rounds_fit_the_surface_between_the_vertices(ghuml_artist):
         reg = register_scan(scan, ghuml_artist, config=config)
         icp[weight] = registration_metrics(ghuml_artist, reg.vertices, points, vertices)["all"]["icp_mm"]
     assert icp[0.1] < 0.97 * icp[0.5], icp
+
+
+def test_tangent_lock_terms_match_finite_differences(rng):
+    """The lock's Gauss-Newton terms are the gradient and Hessian of
+    0.5 w |(I - n n^T)(x - x_anchor)|^2 summed over the locked vertices (zero normal: free)."""
+    import scipy.sparse as sp
+
+    from ghum_dr.register.register import _add_tangent_lock
+
+    V, w = 5, 0.7
+    x_anchor, x = rng.normal(size=(V, 3)), rng.normal(size=(V, 3))
+    n = rng.normal(size=(V, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n[2] = 0.0
+
+    def energy(flat):
+        d = flat.reshape(V, 3) - x_anchor
+        d = d - (d * n).sum(1, keepdims=True) * n
+        d[2] = 0.0
+        return 0.5 * w * np.sum(d ** 2)
+
+    H, g = _add_tangent_lock(sp.csr_matrix((12 * V, 12 * V)), np.zeros(12 * V), x, (x_anchor, n), w)
+    assert not H[:9 * V].nnz and not np.any(g[:9 * V])             # the affine maps A_i are not locked
+    eps = 1e-6
+    fd = np.array([(energy(x.ravel() + eps * e) - energy(x.ravel() - eps * e)) / (2 * eps) for e in np.eye(3 * V)])
+    np.testing.assert_allclose(g[9 * V:], fd, atol=1e-8)
+    fd_H = np.array([(_add_tangent_lock(sp.csr_matrix((12 * V, 12 * V)), np.zeros(12 * V),
+                                        (x.ravel() + eps * e).reshape(V, 3), (x_anchor, n), w)[1][9 * V:] - g[9 * V:])
+                     / eps for e in np.eye(3 * V)])
+    np.testing.assert_allclose(H[9 * V:, 9 * V:].toarray(), fd_H, atol=1e-6)
+    free = slice(9 * V + 6, 9 * V + 9)                                # vertex 2 has no normal
+    assert not np.any(g[free]) and not H[free].nnz
+    along = x_anchor + 0.01 * n                                       # moving along the normal costs nothing
+    np.testing.assert_allclose(_add_tangent_lock(sp.csr_matrix((12 * V, 12 * V)), np.zeros(12 * V), along,
+                                                 (x_anchor, n), w)[1], 0.0, atol=1e-15)
+
+
+def test_tangent_lock_keeps_the_vertices_from_sliding(ghuml_artist):
+    """The smooth scan of the test above, with the last rounds at a low stiffness: locking
+    each vertex's motion along the surface in those rounds (``tangent_lock``) keeps the
+    correspondence the stiffer rounds found (lower vertex error) at about the same ICP."""
+    _, vertices = posed_truth(ghuml_artist, pose_scale=0.1)
+    smooth = trimesh.Trimesh(*trimesh.remesh.subdivide_loop(vertices, np.asarray(ghuml_artist.faces), iterations=2),
+                             process=False)
+    points, face = trimesh.sample.sample_surface(smooth, 12000, seed=0)
+    scan = Scan(points, smooth.face_normals[face])
+    m = {}
+    for lock in (0.0, 1.0):
+        config = RegisterConfig(sample_points=5000, param_iterations=10, acap_rounds=5,
+                                acap_stiffness=(1.0, 1e-2, 1e-4, 1e-6), tangent_lock=lock)
+        reg = register_scan(scan, ghuml_artist, config=config)
+        m[lock] = registration_metrics(ghuml_artist, reg.vertices, points, vertices)["all"]
+    print({k: (v["vertex_mm"], v["icp_mm"]) for k, v in m.items()})
+    assert m[1.0]["vertex_mm"] < 0.9 * m[0.0]["vertex_mm"], m
+    assert m[1.0]["icp_mm"] < 1.05 * m[0.0]["icp_mm"], m

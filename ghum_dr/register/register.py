@@ -130,8 +130,9 @@ class RegisterConfig:
     acap_weights: tuple = (1.0, 1.0, 1.0)   # (eq. 4, eq. 5, eq. 6) before scaling by edge length
     # ACAP weight per round, annealed (the last repeats). Measured on a noise-free GHUML world
     # body: ending at 1e-2 (4 rounds) leaves ICP 1.75 mm; at 3e-5 0.80 mm and a lower vertex
-    # error (2.8 mm); at 1e-5 0.73 mm, but vertices slide along the surface (3.9 mm)
-    acap_stiffness: tuple = (1.0, 0.1, 0.01, 1e-3, 3e-4, 1e-4, 1e-4, 3e-5)
+    # error (2.8 mm); at 1e-5 0.73 mm, but vertices slide along the surface (3.9 mm) unless
+    # the rounds at the last stiffness hold them (tangent_lock)
+    acap_stiffness: tuple = (1.0, 0.1, 0.01, 1e-3, 3e-4, 1e-4, 1e-4, 1e-5)
     closeup_stiffness_floor: float = 3e-4  # close-ups stop annealing here: all their data sits on one
                                       # region, so per vertex it weighs more; measured on a noise-free
                                       # head: 3e-5 gives ICP 0.32 / vertex error 3.9 mm, 3e-4 0.39 / 2.9 mm
@@ -146,6 +147,11 @@ class RegisterConfig:
     closeup_starts: int = 3           # the same for a close-up without landmarks (principal-axis starts)
     finger_coupling: float = 1e-6     # L2 on each finger's DIP - DIP_PIP_RATIO * PIP flexion, rad^-2 (same
                                       # scale as pose_prior): holds the joints of fingers the scan hides
+    tangent_lock: float = 1.0         # in the rounds at the last stiffness, L2 on each rest vertex's motion
+                                      # along its surface since those rounds began (not the hands'), relative
+                                      # to the data term (0: off); they still move along their normals.
+                                      # Noise-free GHUML s000_01 with the 1e-5 stiffness: body vertex error
+                                      # 5.16 -> 4.76 mm, ICP 0.793 -> 0.766 mm (docs/registration.md, session 11)
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
     seed: int = 0
 
@@ -453,9 +459,11 @@ def _apply(theta, translation, beta, free, step, n_free, prob):
 # Free-form ACAP shape step (stage 3)
 # ---------------------------------------------------------------------------------------
 def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, stiffness: float,
-               rest_prior: np.ndarray | None) -> np.ndarray:
+               rest_prior: np.ndarray | None, anchor: tuple | None = None) -> np.ndarray:
     """One Gauss-Newton step on [A, X-bar] at a fixed pose: data (linear in X-bar through
-    the posing map), ACAP (eq. 6 linearised), optional L2 pull to ``rest_prior``."""
+    the posing map), ACAP (eq. 6 linearised), optional L2 pull to ``rest_prior``, optional
+    ``anchor`` = (x (V, 3), unit normals (V, 3)): an L2 on X-bar - x projected on each
+    vertex's tangent plane, weight ``config.tangent_lock`` / V."""
     V = acap.n_vertices
     M, o = prob.art.linear_map(posed)
     vid, bary, normal, target, weight = rows
@@ -482,6 +490,8 @@ def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, st
         w = prob.config.rest_prior / V
         diag[9 * V:] += w
         g = g + np.concatenate([np.zeros(9 * V), w * (x - rest_prior).ravel()])
+    if anchor is not None and prob.config.tangent_lock > 0:
+        H, g = _add_tangent_lock(H, g, x, anchor, prob.config.tangent_lock / V)
     lr = prob.landmark_residuals(posed)
     if prob.landmarks.surface:
         # surface landmarks act on X-bar through the posing map like ICP rows
@@ -498,6 +508,21 @@ def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, st
         g = g + wl * (Jl.T @ lr[:3 * L])
     H = (H + sp.diags(diag)).tocsr()
     return z + solve_spd(H, -g, rtol=prob.config.cg_rtol)
+
+
+def _add_tangent_lock(H, g, x, anchor, weight):
+    """H, g of the [A, X-bar] system plus weight * |(I - n n^T)(X-bar - x_anchor)|^2 per vertex."""
+    V = len(x)
+    x_anchor, n = anchor
+    P = np.eye(3)[None] - n[:, :, None] * n[:, None, :]                    # (V, 3, 3) tangent projectors
+    P[~n.any(1)] = 0.0                                                     # zero normal: vertex not locked
+    idx = 9 * V + 3 * np.arange(V)[:, None] + np.arange(3)                 # (V, 3) X-bar unknowns
+    rr = np.broadcast_to(idx[:, :, None], (V, 3, 3)).ravel()
+    cc = np.broadcast_to(idx[:, None, :], (V, 3, 3)).ravel()
+    H = H + sp.csr_matrix((weight * P.ravel(), (rr, cc)), shape=H.shape)
+    g = g.copy()
+    g[9 * V:] += weight * np.einsum("vij,vj->vi", P, x - x_anchor).ravel()
+    return H, g
 
 
 def solve_spd(H: sp.spmatrix, b: np.ndarray, rtol: float = 1e-4, maxiter: int = 3000) -> np.ndarray:
@@ -617,6 +642,7 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     acap = ACAP(x0, edges, weights=(w4 * ell2, w5, w6 * ell2))
     z = ACAP.identity(x0)
     A, rest = acap.split(z)
+    anchor = None
     for k in range(config.acap_rounds):
         step = min(k, len(config.acap_stiffness) - 1)
         final = step == len(config.acap_stiffness) - 1      # the rounds at the last stiffness
@@ -627,7 +653,10 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
         ids = prob.sample(None if last else config.sample_points)
         posed = prob.art.pose(rest, theta, translation)
         rows = prob.icp_rows(posed, ids, config.gate_end, True, config.final_reverse_weight if final else None)
-        z = _acap_step(prob, acap, z, posed, rows, stiffness, rest_prior)
+        if final and anchor is None:
+            locked = ~(model.hand_l_mask | model.hand_r_mask)
+            anchor = (rest.copy(), vertex_normals(rest, prob.faces) * locked[:, None])
+        z = _acap_step(prob, acap, z, posed, rows, stiffness, rest_prior, anchor if final else None)
         A, rest = acap.split(z)
         history.append({"stage": "acap", "iteration": k, "stiffness": stiffness,
                         "acap_energy": acap.energy(z), "n_rows": int(len(rows[0]))})
