@@ -116,7 +116,7 @@ def get_landmarks(scan, kind, views, cache: Path | None):
     return found, seconds, message
 
 
-def run_one(scan, model, kind, truth=None, views=6, cache=None, units="auto"):
+def run_one(scan, model, kind, truth=None, views=6, cache=None, units="auto", config=None):
     from ghum_dr.register import register_scan, registration_metrics
     from ghum_dr.register.scan import prepare_scan
 
@@ -133,7 +133,7 @@ def run_one(scan, model, kind, truth=None, views=6, cache=None, units="auto"):
     t0, c0 = time.perf_counter(), time.process_time()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        reg = register_scan(clean, model, kind=kind, landmarks=landmarks)
+        reg = register_scan(clean, model, kind=kind, landmarks=landmarks, config=config)
     out["register_seconds"] = round(time.perf_counter() - t0, 1)
     out["register_cpu_seconds"] = round(time.process_time() - c0, 1)
     out["warnings"] = [str(w.message) for w in caught]
@@ -146,6 +146,26 @@ def run_one(scan, model, kind, truth=None, views=6, cache=None, units="auto"):
     out["region"] = "all" if kind == "body" else kind
     out["peak_rss_mb"] = round(peak_mb(), 0)
     return out
+
+
+def register_config(overrides: list[str]):
+    """A RegisterConfig with ``FIELD=VALUE`` overrides (Python literals); clear errors for
+    unknown fields or values that are not literals."""
+    import ast
+
+    from ghum_dr.register import RegisterConfig
+
+    fields = {f.name for f in dataclasses.fields(RegisterConfig)}
+    values = {}
+    for item in overrides:
+        name, sep, text = item.partition("=")
+        if not sep or name not in fields:
+            raise SystemExit(f"--config {item!r}: expected FIELD=VALUE with FIELD one of {sorted(fields)}")
+        try:
+            values[name] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            raise SystemExit(f"--config {item!r}: {text!r} is not a Python literal (a number, tuple, ...)") from None
+    return RegisterConfig(**values)
 
 
 def save(path: Path, result: dict) -> None:
@@ -172,6 +192,8 @@ def main(argv=None) -> int:
     p.add_argument("--real", action="store_true", help="also the real scans in ../shared/data/scans")
     p.add_argument("--tag", default="world", help="output file register_<tag>.json")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--config", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="RegisterConfig overrides for ablations, e.g. tangent_lock=0 'acap_stiffness=(1, 0.1)'")
     args = p.parse_args(argv)
     path = args.out / f"register_{args.tag}.json"
     result = json.loads(path.read_text()) if path.is_file() else {"world": {}, "real": {}}
@@ -182,6 +204,12 @@ def main(argv=None) -> int:
     result["commands"] = sorted(set(result["commands"]) | {" ".join(sys.argv)})
     args.out.mkdir(parents=True, exist_ok=True)
     budget = args.limit if args.limit is not None else 10 ** 9
+    config = register_config(args.config)
+    earlier = result.get("config_overrides", [] if result["world"] or result["real"] else args.config)
+    result["config_overrides"] = args.config
+    if earlier != args.config:
+        raise SystemExit(f"{path} holds results with --config {earlier}, not {args.config}: "
+                         "pass another --tag")
     for name in args.models:
         model = ghum_dr.load(f"{ghum_dr.model_drjit.model_family(name)}-artist")  # registration deforms the artist template
         if args.world is not None:
@@ -200,7 +228,7 @@ def main(argv=None) -> int:
                 s, t = item.load_scan(), item.load_truth()
                 cache = args.landmark_cache / item.id if args.landmark_cache else None
                 r = run_one(Scan(s.points, s.normals, s.colors, s.faces), model, item.kind, t, args.views,
-                            cache, units="m")
+                            cache, units="m", config=config)
                 r["pose_kind"] = item.pose_kind
                 r["noise_level_mm"] = noise_level_mm(s.points, t)
                 result["world"][key] = r
@@ -213,7 +241,7 @@ def main(argv=None) -> int:
                 if f"{name}/{key}" in result["real"] or budget <= 0:
                     continue
                 cache = args.landmark_cache / key if args.landmark_cache else None
-                r = run_one(load_scan(SHARED / rel), model, kind, views=args.views, cache=cache)
+                r = run_one(load_scan(SHARED / rel), model, kind, views=args.views, cache=cache, config=config)
                 result["real"][f"{name}/{key}"] = r
                 budget -= 1
                 save(path, result)

@@ -240,3 +240,23 @@ def test_tangent_lock_keeps_the_vertices_from_sliding(ghuml_artist):
     print({k: (v["vertex_mm"], v["icp_mm"]) for k, v in m.items()})
     assert m[1.0]["vertex_mm"] < 0.9 * m[0.0]["vertex_mm"], m
     assert m[1.0]["icp_mm"] < 1.05 * m[0.0]["icp_mm"], m
+
+
+def test_bench_register_config_overrides(monkeypatch, tmp_path):
+    """``bench_register.py --config FIELD=VALUE`` builds the ablation's RegisterConfig,
+    names what is wrong with a bad override, and will not mix two configs in one file."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_register import main, register_config
+
+    config = register_config(["tangent_lock=0", "acap_stiffness=(1.0, 0.1)"])
+    assert config.tangent_lock == 0 and config.acap_stiffness == (1.0, 0.1)
+    assert register_config([]) == RegisterConfig()
+    with pytest.raises(SystemExit, match="FIELD one of"):
+        register_config(["stiffness=1"])
+    with pytest.raises(SystemExit, match="not a Python literal"):
+        register_config(["tangent_lock=strong"])
+    (tmp_path / "register_t.json").write_text(json.dumps({"world": {"ghuml/s000_01": {}}, "real": {}}))
+    with pytest.raises(SystemExit, match="pass another --tag"):
+        main(["--out", str(tmp_path), "--tag", "t", "--config", "tangent_lock=0"])

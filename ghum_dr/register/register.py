@@ -14,8 +14,11 @@ scipy.sparse), closest points re-computed from spatial indices at every outer it
    Its rest shape is the ACAP reference ``x0`` below.
 3. **Free-form ACAP**: per-vertex affine maps (A_i, b_i) and rest vertices X-bar under the
    ACAP energy (:mod:`ghum_dr.register.acap`), alternated with pose updates; the ACAP
-   stiffness is annealed downwards (1 -> 3e-5) so the deformation starts stiff; each
-   Gauss-Newton system is solved by conjugate gradients (:func:`solve_spd`).
+   stiffness is annealed downwards (1 -> 1e-5) so the deformation starts stiff; in the
+   rounds at the last stiffness each vertex may move along its normal but hardly along the
+   surface (``tangent_lock``), so the correspondence the stiffer rounds found stays while
+   the mesh fits the surface closely; each Gauss-Newton system is solved by conjugate
+   gradients (:func:`solve_spd`).
 
 Data terms (eq. 2): point-to-plane residuals ``n . (B_i(X*) - Y_i)`` from scan points to
 their closest points on the posed mesh (n: mesh normal there), plus the reverse direction
