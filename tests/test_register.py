@@ -29,6 +29,16 @@ def surface_scan(model, vertices, n, seed=0, noise=0.0):
     return Scan(points, normals)
 
 
+def smooth_scan(model, n=12000):
+    """The posed mesh Loop-subdivided twice (a surface the template can only approximate by
+    flat triangles), sampled at n points: (template-topology truth (V, 3), points, Scan)."""
+    _, vertices = posed_truth(model, pose_scale=0.1)
+    smooth = trimesh.Trimesh(*trimesh.remesh.subdivide_loop(vertices, np.asarray(model.faces), iterations=2),
+                             process=False)
+    points, face = trimesh.sample.sample_surface(smooth, n, seed=0)
+    return vertices, points, Scan(points, smooth.face_normals[face])
+
+
 def test_articulation_matches_model_and_finite_differences(ghuml_artist):
     p, vertices = posed_truth(ghuml_artist, pose_scale=0.3)
     basis = ghuml_artist.arrays["shape_basis"].reshape(ghuml_artist.n_shape, -1, 3)
@@ -173,11 +183,7 @@ def test_final_rounds_fit_the_surface_between_the_vertices(ghuml_artist):
     rounds at the last stiffness (``final_reverse_weight``), the triangles fit the surface
     between the vertices instead of each vertex sitting on it (measured 0.498 -> 0.476 mm
     ICP, 1.57 -> 1.49 mm vertex error)."""
-    _, vertices = posed_truth(ghuml_artist, pose_scale=0.1)
-    smooth = trimesh.Trimesh(*trimesh.remesh.subdivide_loop(vertices, np.asarray(ghuml_artist.faces), iterations=2),
-                             process=False)
-    points, face = trimesh.sample.sample_surface(smooth, 12000, seed=0)
-    scan = Scan(points, smooth.face_normals[face])
+    vertices, points, scan = smooth_scan(ghuml_artist)
     icp = {}
     for weight in (0.5, 0.1):
         config = RegisterConfig(sample_points=5000, param_iterations=10, acap_rounds=4,
@@ -226,11 +232,7 @@ def test_tangent_lock_keeps_the_vertices_from_sliding(ghuml_artist):
     """The smooth scan of the test above, with the last rounds at a low stiffness: locking
     each vertex's motion along the surface in those rounds (``tangent_lock``) keeps the
     correspondence the stiffer rounds found (lower vertex error) at about the same ICP."""
-    _, vertices = posed_truth(ghuml_artist, pose_scale=0.1)
-    smooth = trimesh.Trimesh(*trimesh.remesh.subdivide_loop(vertices, np.asarray(ghuml_artist.faces), iterations=2),
-                             process=False)
-    points, face = trimesh.sample.sample_surface(smooth, 12000, seed=0)
-    scan = Scan(points, smooth.face_normals[face])
+    vertices, points, scan = smooth_scan(ghuml_artist)
     m = {}
     for lock in (0.0, 1.0):
         config = RegisterConfig(sample_points=5000, param_iterations=10, acap_rounds=5,
