@@ -239,7 +239,6 @@ def test_tangent_lock_keeps_the_vertices_from_sliding(ghuml_artist):
                                 acap_stiffness=(1.0, 1e-2, 1e-4, 1e-6), tangent_lock=lock)
         reg = register_scan(scan, ghuml_artist, config=config)
         m[lock] = registration_metrics(ghuml_artist, reg.vertices, points, vertices)["all"]
-    print({k: (v["vertex_mm"], v["icp_mm"]) for k, v in m.items()})
     assert m[1.0]["vertex_mm"] < 0.9 * m[0.0]["vertex_mm"], m
     assert m[1.0]["icp_mm"] < 1.05 * m[0.0]["icp_mm"], m
 
