@@ -6,6 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
+import ghum_dr
 from ghum_dr.scenes.camera import Camera
 from ghum_dr.template.mesh import closest_surface_points, ghum_mesh
 from ghum_dr.world import World, WorldConfig, WorldError, generate_world
@@ -49,6 +50,7 @@ def test_contract_api_and_formats(world):
     assert world.items_in(split="test") == []
     with pytest.raises(WorldError, match="kind must be one of"):
         world.items_in(kind="foot")
+    ghuml_arrays, ghum_faces = ghum_dr.load("ghuml").arrays, np.asarray(ghum_dr.load("ghum").faces)
     for item in world.items:
         scan, truth = item.load_scan(), item.load_truth()
         n = len(scan.points)
@@ -59,6 +61,10 @@ def test_contract_api_and_formats(world):
         assert scan.faces.shape[1] == 3 and 0 <= scan.faces.min() and scan.faces.max() < n
         assert truth.ghum_vertices.shape == truth.rest_ghum_vertices.shape == (13524, 3)
         assert truth.ghuml_vertices.shape == (3182, 3) and truth.joints.shape == (63, 3)
+        # in the shipped GHUML's topology, each vertex at its place on the GHUM truth
+        on_ghum = np.einsum("vk,vkd->vd", ghuml_arrays["correspondence_barycentric"],
+                            truth.ghum_vertices[ghum_faces[ghuml_arrays["correspondence_triangle"]]])
+        np.testing.assert_allclose(truth.ghuml_vertices, on_ghum, atol=1e-9)
         assert len(truth.params["theta"]) == 121 and truth.params["id"] == item.id
         assert truth.arrays["scan_triangle"].shape == (n,)
         json.dumps(truth.params)

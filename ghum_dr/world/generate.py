@@ -246,6 +246,20 @@ def pose_subject(subject: Subject, theta: np.ndarray, expression: dict, rng: np.
     return posed + shift, joints + shift, shift, expressed
 
 
+@functools.lru_cache(maxsize=1)
+def shipped_ghuml_correspondence():
+    """Where each vertex of the shipped GHUML template (``ghum_dr.load("ghuml")``) lies on
+    GHUM: the truth's GHUML vertices must be in the topology users register, and a rebuild
+    of the template from source can differ from the shipped one (3,184 vertices instead of
+    3,182 on one machine: its remesher's tie-breaks follow floating-point rounding)."""
+    from ghum_dr.model_drjit import asset_path
+    from ghum_dr.template.ghuml import Correspondence
+
+    with np.load(asset_path("ghuml"), allow_pickle=False) as data:
+        return Correspondence(data["correspondence_triangle"].astype(np.int64),
+                              data["correspondence_barycentric"].astype(np.float64))
+
+
 def make_item(config: WorldConfig, subject: Subject, entry: dict, index_in_subject: int,
               mocap: np.ndarray | None):
     """Generate one item: (Scan arrays dict, truth arrays dict, params dict)."""
@@ -275,8 +289,8 @@ def make_item(config: WorldConfig, subject: Subject, entry: dict, index_in_subje
     n_body = len(mh.vertex_groups()["body"])
     eye_centres = np.stack([rest[n_body:n_body + 72].mean(0), rest[n_body + 72:].mean(0)])
     colors = appearance.point_colors(subject.look, interp(rest), regions, eye_centres, rng)
-    gm, corr = ghuml.ghuml_mesh()
-    truth = {"ghum_vertices": posed, "ghuml_vertices": ghuml.transfer(posed, corr, mesh.triangles),
+    truth = {"ghum_vertices": posed, "ghuml_vertices": ghuml.transfer(posed, shipped_ghuml_correspondence(),
+                                                                        mesh.triangles),
              "joints": joints, "rest_ghum_vertices": rest,
              "rest_joints": subject.rest.centres, "theta": theta, "translation": translation,
              "expressed_rest_ghum_vertices": expressed,
