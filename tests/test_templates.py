@@ -1,5 +1,7 @@
 """Shipped template assets: counts, symmetry, mesh quality, rigging, labels, landmarks,
 and that the builder reproduces them from the MakeHuman files."""
+import json
+
 import numpy as np
 import pytest
 import trimesh
@@ -102,19 +104,47 @@ def test_assets_have_provenance_and_licence(model):
 
 
 @pytest.mark.slow
+def _assert_json_close(a, b, path="keypoints"):
+    """Same structure, keys and strings; numbers equal to 1e-6."""
+    assert type(a) is type(b) or {type(a), type(b)} <= {int, float}, f"{path}: {a!r} vs {b!r}"
+    if isinstance(a, dict):
+        assert sorted(a) == sorted(b), path
+        for key in a:
+            _assert_json_close(a[key], b[key], f"{path}.{key}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_json_close(x, y, f"{path}[{i}]")
+    elif isinstance(a, (int, float)) and not isinstance(a, bool):
+        assert abs(a - b) <= 1e-6, f"{path}: {a} vs {b}"
+    else:
+        assert a == b, f"{path}: {a!r} vs {b!r}"
+
+
+def _landmark_points(arrays) -> np.ndarray:
+    corners = arrays["vertices"][arrays["triangles"][arrays["landmark_triangles"]]]
+    return np.einsum("lc,lcd->ld", arrays["landmark_barycentric"], corners)
+
+
 def test_builder_reproduces_shipped_assets(tmp_path):
-    """Rebuild from the MakeHuman files and compare with the package data."""
+    """Rebuild from the MakeHuman files and compare with the package data (GHUML keeps the
+    shipped topology, as the builder does by default, since the remesh can differ on
+    another CPU: :func:`ghum_dr.template.ghuml.shipped_topology`)."""
     from ghum_dr.template import build
 
     models = ("ghum", "ghuml") if ghum_dr.model_drjit.asset_path("ghuml-artist").is_file() else ("ghum",)
     build.build_all(tmp_path, models)
     shipped_keypoints = ghum_dr.model_drjit.asset_path("ghum").parent / "keypoints.json"
-    assert (tmp_path / "keypoints.json").read_text() == shipped_keypoints.read_text()
+    # numbers to 1e-6: the 7th printed digit of a float32 can differ between CPUs
+    _assert_json_close(json.loads((tmp_path / "keypoints.json").read_text()), json.loads(shipped_keypoints.read_text()))
     for name in models:
         shipped = np.load(ghum_dr.model_drjit.asset_path(f"{name}-artist"))
         rebuilt = np.load(tmp_path / f"{name}.npz")
         assert sorted(shipped.files) == sorted(rebuilt.files)
-        for key in shipped.files:
+        # a landmark on an edge lies on both its triangles: compare the points
+        np.testing.assert_allclose(_landmark_points(shipped), _landmark_points(rebuilt), atol=1e-6,
+                                   err_msg=f"{name}: landmark points")
+        for key in set(shipped.files) - {"landmark_triangles", "landmark_barycentric"}:
             a, b = shipped[key], rebuilt[key]
             if a.dtype.kind == "f":
                 np.testing.assert_allclose(a, b, atol=1e-5, err_msg=f"{name}:{key}")

@@ -122,11 +122,14 @@ def build_ghum(skeleton: Skeleton, bodies_hm08: np.ndarray) -> GhumBuild:
                      population_v, joint_targets, dense, directions, expression)
 
 
-def build_ghuml(skeleton: Skeleton, ghum: GhumBuild) -> tuple[dict, dict]:
-    """GHUML arrays: its own topology, every GHUM attribute carried over by correspondence."""
+def build_ghuml(skeleton: Skeleton, ghum: GhumBuild, topology: Path | None = None) -> tuple[dict, dict]:
+    """GHUML arrays: its own topology, every GHUM attribute carried over by correspondence.
+
+    topology: a GHUML asset whose topology to keep (:func:`ghuml.shipped_topology`); None
+    remeshes (:func:`ghuml.ghuml_mesh`)."""
     from ghum_dr.template import ghuml
 
-    mesh, corr = ghuml.ghuml_mesh()
+    mesh, corr = ghuml.ghuml_mesh() if topology is None else ghuml.shipped_topology(topology)
     gm = ghum_mesh()
 
     def carry(attribute):
@@ -230,8 +233,10 @@ def save_npz(path: Path, arrays: dict) -> None:
     commit(tmp, path)
 
 
-def build_all(out_dir: Path, models=("ghum", "ghuml"), population_size: int = POPULATION_SIZE) -> dict:
-    """Build and write the requested model assets; returns the build report."""
+def build_all(out_dir: Path, models=("ghum", "ghuml"), population_size: int = POPULATION_SIZE,
+              remesh_ghuml: bool = False) -> dict:
+    """Build and write the requested model assets; returns the build report. GHUML keeps
+    the shipped asset's topology unless ``remesh_ghuml`` or there is none."""
     skeleton = load_skeleton()
     start = time.perf_counter()
     ghum = build_ghum(skeleton, sample_bodies(population_size, SEED))
@@ -246,7 +251,12 @@ def build_all(out_dir: Path, models=("ghum", "ghuml"), population_size: int = PO
         write_keypoints(out_dir / "keypoints.json", GhumModel("ghum", ghum.arrays, skeleton))
     if "ghuml" in models:
         start = time.perf_counter()
-        arrays, ghuml_report = build_ghuml(skeleton, ghum)
+        from ghum_dr.model_drjit import asset_path
+
+        shipped = asset_path("ghuml-artist")
+        topology = None if remesh_ghuml or not shipped.is_file() else Path(str(shipped))
+        arrays, ghuml_report = build_ghuml(skeleton, ghum, topology)
+        ghuml_report["topology"] = "remeshed" if topology is None else f"kept from {topology}"
         save_npz(out_dir / "ghuml.npz", arrays)
         report["ghuml"] = {**ghuml_report, "seconds": round(time.perf_counter() - start, 1)}
     for name in models:
@@ -259,8 +269,11 @@ def main(argv=None) -> None:
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "assets")
     parser.add_argument("--models", nargs="+", default=["ghum", "ghuml"], choices=["ghum", "ghuml"])
     parser.add_argument("--population", type=int, default=POPULATION_SIZE)
+    parser.add_argument("--remesh-ghuml", action="store_true",
+                        help="redo GHUML's remesh instead of keeping the shipped topology (the result "
+                             "can differ between CPUs; trained GHUML models and scan worlds refer to the shipped one)")
     args = parser.parse_args(argv)
-    report = build_all(args.out, tuple(args.models), args.population)
+    report = build_all(args.out, tuple(args.models), args.population, args.remesh_ghuml)
     print(json.dumps(report, indent=1))
 
 

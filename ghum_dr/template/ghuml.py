@@ -1156,6 +1156,26 @@ def ghuml_mesh() -> tuple[TemplateMesh, Correspondence]:
     return b.mesh, b.corr
 
 
+def shipped_topology(path) -> tuple[TemplateMesh, Correspondence]:
+    """The GHUML topology stored in a built asset (``ghum_dr/assets/ghuml.npz``): quads,
+    triangles, mirror table and GHUM correspondence, with the vertices at their places on
+    the GHUM template (like :func:`ghuml_mesh`).
+
+    The remesh behind :func:`ghuml_mesh` takes thousands of split / collapse / flip
+    decisions on floating-point comparisons, so a CPU whose numpy and OpenBLAS kernels round
+    differently can end in another mesh (3,184 vertices instead of 3,182 on an AVX2-only AMD
+    EPYC). The shipped topology is what every GHUML asset, trained model and scan world
+    refers to, so rebuilds start from it (``python -m ghum_dr.template.build``;
+    ``--remesh-ghuml`` redoes the remesh)."""
+    with np.load(path, allow_pickle=False) as data:
+        corr = Correspondence(data["correspondence_triangle"].astype(np.int64),
+                              data["correspondence_barycentric"].astype(np.float64))
+        quads, triangles = data["quads"].astype(np.int64), data["triangles"].astype(np.int64)
+        mirror = data["mirror"].astype(np.int64)
+    ghum = ghum_mesh()
+    return TemplateMesh(transfer(ghum.vertices, corr, ghum.triangles), quads, triangles, mirror), corr
+
+
 def ghuml_regions() -> dict[str, np.ndarray]:
     """Disjoint boolean masks over the GHUML vertices: ``face`` (moved by MakeHuman's face
     units), ``ear``, ``head`` (rest of the head), ``hand``, ``foot``, ``eye`` and ``body``

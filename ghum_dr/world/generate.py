@@ -249,15 +249,12 @@ def pose_subject(subject: Subject, theta: np.ndarray, expression: dict, rng: np.
 @functools.lru_cache(maxsize=1)
 def shipped_ghuml_correspondence():
     """Where each vertex of the shipped GHUML template (``ghum_dr.load("ghuml")``) lies on
-    GHUM: the truth's GHUML vertices must be in the topology users register, and a rebuild
-    of the template from source can differ from the shipped one (3,184 vertices instead of
-    3,182 on one machine: its remesher's tie-breaks follow floating-point rounding)."""
+    GHUM: the truth's GHUML vertices must be in the topology users register (a remesh of
+    the template from source can differ, see :func:`ghuml.shipped_topology`)."""
     from ghum_dr.model_drjit import asset_path
-    from ghum_dr.template.ghuml import Correspondence
+    from ghum_dr.template.ghuml import shipped_topology
 
-    with np.load(asset_path("ghuml"), allow_pickle=False) as data:
-        return Correspondence(data["correspondence_triangle"].astype(np.int64),
-                              data["correspondence_barycentric"].astype(np.float64))
+    return shipped_topology(asset_path("ghuml"))[1]
 
 
 def make_item(config: WorldConfig, subject: Subject, entry: dict, index_in_subject: int,
