@@ -103,7 +103,6 @@ def test_assets_have_provenance_and_licence(model):
     assert "CC0" in str(model.arrays["provenance"])
 
 
-@pytest.mark.slow
 def _assert_json_close(a, b, path="keypoints"):
     """Same structure, keys and strings; numbers equal to 1e-6."""
     assert type(a) is type(b) or {type(a), type(b)} <= {int, float}, f"{path}: {a!r} vs {b!r}"
@@ -126,6 +125,7 @@ def _landmark_points(arrays) -> np.ndarray:
     return np.einsum("lc,lcd->ld", arrays["landmark_barycentric"], corners)
 
 
+@pytest.mark.slow
 def test_builder_reproduces_shipped_assets(tmp_path):
     """Rebuild from the MakeHuman files and compare with the package data (GHUML keeps the
     shipped topology, as the builder does by default, since the remesh can differ on

@@ -50,7 +50,7 @@ def test_contract_api_and_formats(world):
     assert world.items_in(split="test") == []
     with pytest.raises(WorldError, match="kind must be one of"):
         world.items_in(kind="foot")
-    ghuml_arrays, ghum_faces = ghum_dr.load("ghuml").arrays, np.asarray(ghum_dr.load("ghum").faces)
+    ghuml_arrays, ghum_faces = ghum_dr.load("ghuml-artist").arrays, np.asarray(ghum_dr.load("ghum-artist").faces)
     for item in world.items:
         scan, truth = item.load_scan(), item.load_truth()
         n = len(scan.points)

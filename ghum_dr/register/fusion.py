@@ -68,7 +68,10 @@ class FusionConfig:
     """Fusion settings. Weights are relative to each scan's mean squared ICP residual (m^2)."""
 
     rounds: int = 3                      # shape steps + pose updates
-    acap_stiffness: tuple = (0.05, 0.02, 0.01)   # s per round (the body registration ends at 0.01)
+    acap_stiffness: tuple = (0.05, 0.02, 0.01)   # s per round: stiffer than the body registration's last
+                                         # rounds (1e-5, with their tangent lock); fusing at 1e-4 gave GHUML
+                                         # s000 a better rest body but a worse head and worse posed
+                                         # registrations (docs/registration.md, session 12)
     bone_weight: float = 1e-3            # w_o of eq. 8
     closeup_pose_prior: float = 1e-6     # p_d on a close-up's non-root angles, per rad^2
     neutral_pose_prior: float = 1e-3     # the same on the neutral body scan (its registration and

@@ -248,13 +248,14 @@ def pose_subject(subject: Subject, theta: np.ndarray, expression: dict, rng: np.
 
 @functools.lru_cache(maxsize=1)
 def shipped_ghuml_correspondence():
-    """Where each vertex of the shipped GHUML template (``ghum_dr.load("ghuml")``) lies on
-    GHUM: the truth's GHUML vertices must be in the topology users register (a remesh of
-    the template from source can differ, see :func:`ghuml.shipped_topology`)."""
+    """Where each vertex of the shipped GHUML template (``ghum_dr.load("ghuml-artist")``;
+    the trained GHUML shares its topology) lies on GHUM: the truth's GHUML vertices must be
+    in the topology users register (a remesh of the template from source can differ, see
+    :func:`ghuml.shipped_topology`)."""
     from ghum_dr.model_drjit import asset_path
     from ghum_dr.template.ghuml import shipped_topology
 
-    return shipped_topology(asset_path("ghuml"))[1]
+    return shipped_topology(asset_path("ghuml-artist"))[1]
 
 
 def make_item(config: WorldConfig, subject: Subject, entry: dict, index_in_subject: int,
