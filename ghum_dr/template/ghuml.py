@@ -22,7 +22,9 @@ decimation. See ``docs/ghuml_template.md`` for the method, parameters and statis
    those barycentric combinations), so per-vertex GHUM attributes :func:`transfer`.
 7. Two 32-vertex all-quad eyeballs (a subset of GHUM's eyeball vertices) are appended.
 
-Deterministic: no random numbers, stable orders. Builds in ~15 s (cached per process).
+Deterministic on one CPU: no random numbers, stable orders. Not across CPUs: the remesh's
+floating-point decisions can end in another mesh, so builds keep the shipped topology
+(:func:`shipped_topology`). Builds in ~15 s (cached per process).
 """
 from __future__ import annotations
 
