@@ -16,7 +16,6 @@ import platform
 import time
 from pathlib import Path
 
-import numpy as np
 
 import ghum_dr
 from ghum_dr.fit import FitConfig, FitTargets, fit

@@ -21,7 +21,6 @@ function, so the model composes with any Dr.Jit/Mitsuba loss. Gathers on AD path
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import numpy as np
 
@@ -985,7 +984,6 @@ class GhumModel:
         n_vertices = len(self.rest_vertices)
         self.n_shape = int(arrays["shape_basis"].shape[0])
         self.n_expression = int(arrays["expression_basis"].shape[0])
-        n_face = len(arrays["expression_vertices"])
         self.trainable = {  # flattened row-major: mean (3V), bases (Kb, 3V) and (Kf, 3Vf)
             "mean": _float(arrays["vertices"]),
             "shape_basis": _float(arrays["shape_basis"]),

@@ -4,7 +4,6 @@ Everything here is fast (no detector); the COCO cases read the shared data folde
 when it is absent.
 """
 import json
-import math
 import os
 from pathlib import Path
 

@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 import trimesh
 
 from ghum_dr.register import (RegisterConfig, Scan, ScanError, load_scan, prepare_scan, register_scan,
@@ -57,6 +58,58 @@ def test_articulation_matches_model_and_finite_differences(ghuml_artist):
         np.testing.assert_allclose(Jj[:, :, k], (a.joints - b.joints) / (2 * h), atol=2e-7)
     M, o = art.linear_map(posed)
     np.testing.assert_allclose(np.einsum("vab,vb->va", M, rest) + o, posed.vertices, atol=1e-12)
+
+
+def test_rest_jacobian_moves_the_joint_centres_with_the_rest_shape(ghuml_artist, rng):
+    """Posing is affine in the rest vertices, joint centres included (c = C X-bar): the ACAP
+    step's Jacobian Jd + Jt G P matches central differences of re-posed residual rows, for
+    vertices the regressor reads and vertices it does not; Jd alone (centres held) does not."""
+    from ghum_dr.register.register import _centre_regressor, _rest_jacobian
+
+    art = Articulation(ghuml_artist)
+    V = ghuml_artist.n_vertices
+    theta = np.clip(rng.normal(scale=0.4, size=ghuml_artist.skeleton.n_dofs), *ghuml_artist.joint_limits)
+    rest = np.asarray(ghuml_artist.rest_vertices, float) + rng.normal(scale=0.003, size=(V, 3))
+    translation = np.array([0.1, 0.9, -0.2])
+    vid = np.asarray(ghuml_artist.faces)[rng.integers(0, len(ghuml_artist.faces), 60)]
+    bary, normal = rng.dirichlet(np.ones(3), 60), rng.normal(size=(60, 3))
+    Jd, Jt, G = _rest_jacobian(art, art.pose(rest, theta, translation), vid, bary, normal)
+    full = (Jd + Jt @ sp.csr_matrix(G) @ _centre_regressor(art, V))[:, 9 * V:].toarray()
+
+    def rows(x):
+        return np.einsum("rc,rd,rcd->r", bary, normal, art.pose(x, theta, translation).vertices[vid])
+
+    read = 3 * np.unique(art.regressor.indices)
+    columns = np.concatenate([rng.choice(3 * V, 20, replace=False), read[rng.choice(len(read), 20)] + 1])
+    h = 1e-6
+    for col in columns:
+        step = np.zeros(3 * V)
+        step[col] = h
+        fd = (rows(rest + step.reshape(V, 3)) - rows(rest - step.reshape(V, 3))) / (2 * h)
+        np.testing.assert_allclose(full[:, col], fd, atol=1e-8)
+    held = Jd[:, 9 * V:].toarray()[:, read]
+    assert np.abs(held - full[:, read]).max() > 1e-2
+
+
+def test_centre_terms_complete_the_explicit_system(rng):
+    """The factored operator of :func:`_with_centre_terms` equals the explicit normal matrix
+    of J = Jd + Jt G P (and its diagonal and gradient), on a small random system."""
+    from ghum_dr.register.register import _with_centre_terms
+
+    R, n, k = 40, 30, 6
+    Jd = sp.random(R, n, density=0.2, random_state=2, format="csr")
+    Jt = sp.random(R, k, density=0.5, random_state=3, format="csr")
+    G = rng.normal(size=(k, k))
+    P = sp.random(k, n, density=0.3, random_state=4, format="csr")
+    w, r = rng.uniform(0.5, 2, R), rng.normal(size=R)
+    H = (Jd.T @ sp.diags(w) @ Jd + sp.eye(n)).tocsr()
+    g = Jd.T @ (w * r)
+    operator, diagonal, gradient = _with_centre_terms(H, g, Jd, Jt, G, w, r, P)
+    J = Jd.toarray() + Jt.toarray() @ G @ P.toarray()
+    explicit = J.T @ np.diag(w) @ J + np.eye(n)
+    np.testing.assert_allclose(operator @ np.eye(n), explicit, atol=1e-12)
+    np.testing.assert_allclose(diagonal, np.diag(explicit), atol=1e-12)
+    np.testing.assert_allclose(gradient, J.T @ (w * r), atol=1e-12)
 
 
 def test_closest_points_match_brute_force(ghuml_artist, rng):
@@ -130,9 +183,11 @@ def test_landmarks_json(ghuml_artist, tmp_path):
 
 
 @pytest.mark.slow
-def test_registration_recovers_synthetic_scan(ghuml_artist, tmp_path):
+@pytest.mark.parametrize("exact_joint_centres", [False, True])
+def test_registration_recovers_synthetic_scan(ghuml_artist, tmp_path, exact_joint_centres):
     """Posed, reshaped GHUML body with a free-form bump outside the shape space, scanned as
-    random surface samples with 0.5 mm noise: registration recovers the vertices."""
+    random surface samples with 0.5 mm noise: registration recovers the vertices (with the
+    ACAP steps holding the joint centres, and with them moving with X-bar)."""
     p, vertices = posed_truth(ghuml_artist, pose_scale=0.1)
     belly = np.flatnonzero(np.array(ghuml_artist.part_names)[ghuml_artist.part_labels] == "abdomen")
     centre = vertices[belly[np.argmax(vertices[belly, 2])]]
@@ -140,7 +195,8 @@ def test_registration_recovers_synthetic_scan(ghuml_artist, tmp_path):
     normals = trimesh.Trimesh(vertices, ghuml_artist.faces, process=False).vertex_normals
     truth = vertices + 0.01 * bump[:, None] * normals          # 1 cm bump on the belly
     scan = surface_scan(ghuml_artist, truth, 12000, noise=0.0005)
-    config = RegisterConfig(sample_points=5000, param_iterations=10, acap_rounds=3)
+    config = RegisterConfig(sample_points=5000, param_iterations=10, acap_rounds=3,
+                            exact_joint_centres=exact_joint_centres)
     reg = register_scan(scan, ghuml_artist, config=config)
     m = save_registration(tmp_path / "reg", reg, ghuml_artist, scan.points, truth)
     assert m["body"]["vertex_mm"] < 4.0, m

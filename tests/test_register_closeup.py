@@ -51,7 +51,10 @@ def test_solve_spd_matches_a_direct_solve(rng):
     A = sp.random(n, n, density=0.01, random_state=1) + sp.eye(n)
     H = (A.T @ A + 1e-3 * sp.eye(n)).tocsr()
     b = rng.normal(size=n)
-    np.testing.assert_allclose(solve_spd(H, b, rtol=1e-10), spla.spsolve(H.tocsc(), b), rtol=1e-6, atol=1e-8)
+    direct = spla.spsolve(H.tocsc(), b)
+    np.testing.assert_allclose(solve_spd(H, b, rtol=1e-10), direct, rtol=1e-6, atol=1e-8)
+    operator = spla.aslinearoperator(H)
+    np.testing.assert_allclose(solve_spd(operator, b, rtol=1e-10, diagonal=H.diagonal()), direct, rtol=1e-6, atol=1e-8)
 
 
 @pytest.mark.slow

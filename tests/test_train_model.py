@@ -21,7 +21,6 @@ def ghuml():
 
 def test_initial_components_reproduce_the_artist_model(ghuml):
     a = ghuml.arrays
-    rng = np.random.default_rng(0)
     # a VAE whose PCA *is* the artist space: mean and basis of the artist, identity layers
     shape = VAE._assemble(a["vertices"].ravel(), a["shape_basis"].astype(np.float64),
                           np.zeros((a["shape_basis"].shape[1], ghuml.n_shape)), ghuml.n_shape, (128, 128))

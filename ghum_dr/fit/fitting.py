@@ -1424,7 +1424,6 @@ def _estimate_translation(model, kpm, views, obs, pose: Params) -> np.ndarray:
     """Root translation putting ``pose`` where the targets see the body (module docstring)."""
     out = model(pose)
     vertices = out.vertices.numpy()[0]
-    model_pts, model_centroid = {}, []
     rays = []
     for v, o in zip(views, obs):
         if o is None:
@@ -1507,7 +1506,6 @@ def fit(model, targets, config: FitConfig | None = None) -> FitResult:
     views, targets = _prepare_views(model, targets, config, kpm)
     losses = _Losses()
     objective = _Objective(model, views, config, kpm, losses)
-    s = model.skeleton
     lower, upper = model.joint_limits
     obs = _observations(views, kpm)
     latent = objective.latent_prior("full")

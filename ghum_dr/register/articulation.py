@@ -10,7 +10,10 @@ Jacobians Gauss-Newton needs:
   turns everything skinned to j's subtree about the world axis u_k through the joint:
   d x / d theta_k = u_k x (x - p_j), weighted by the skin weights of the subtree.
 - for fixed pose and joint centres, posed vertices are affine in the rest vertices:
-  x*_i = M_i x_i + o_i with M_i = sum_k w_ik R_k (:meth:`Articulation.linear_map`).
+  x*_i = M_i x_i + o_i with M_i = sum_k w_ik R_k (:meth:`Articulation.linear_map`);
+- the joint centres c = C rest move the bones too: at fixed pose the bones' skinning
+  translations are linear in them (:meth:`Articulation.translation_map`), so the whole map
+  rest -> posed is affine.
 """
 from __future__ import annotations
 
@@ -78,6 +81,19 @@ class Articulation:
         M = np.einsum("vk,vkab->vab", w, posed.rotations[j])
         o = np.einsum("vk,vka->va", w, offset[j])
         return M, o
+
+    def translation_map(self, posed: Posed) -> np.ndarray:
+        """(3J, 3J) G = d t / d c at ``posed``'s fixed pose: how the rest joint centres c move
+        the bones' skinning translations t_k = p_k - R_k c_k (x*_i = sum_k w_ik (R_k x_i + t_k)).
+        Block (k, m) is D_m = R_parent(m) - R_m (identity for the root's parent) when m is k
+        or one of its ancestors, else zero: moving c_m moves joint m and all below it by
+        R_parent(m) dc_m, and the bones from m down take back R_m dc_m."""
+        parents = np.asarray(self.skeleton.parents)
+        parent_rot = np.where((parents < 0)[:, None, None], np.eye(3), posed.rotations[np.maximum(parents, 0)])
+        D = parent_rot - posed.rotations                                  # (J, 3, 3)
+        J = len(D)
+        G = self.subtree.T[:, None, :, None] * np.transpose(D, (1, 0, 2))[None]   # (k, a, m, b)
+        return G.reshape(3 * J, 3 * J)
 
     def dof_axes(self, posed: Posed) -> np.ndarray:
         """(n_dofs, 3) world rotation axis of every angle of ``posed``."""

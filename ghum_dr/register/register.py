@@ -141,6 +141,12 @@ class RegisterConfig:
                                       # head: 3e-5 gives ICP 0.32 / vertex error 3.9 mm, 3e-4 0.39 / 2.9 mm
     acap_pose_iterations: int = 1     # pose LM iterations after each ACAP round
     cg_rtol: float = 1e-4             # relative residual of the ACAP stage's conjugate-gradient solve
+    exact_joint_centres: bool = False  # the ACAP steps see that X-bar moves the joint centres regressed from it
+                                      # (:func:`_rest_jacobian`); off, they hold the centres, which the re-posed
+                                      # mesh then does not. On: noise-free world hands 3.31 / 3.59 / 3.09 / 4.56
+                                      # -> 3.10 / 2.91 / 2.45 / 4.34 mm (GHUML, GHUM s000_01 / 02), but GHUM
+                                      # bodies take ~30% longer and a partial posed scan's head with the rest
+                                      # prior went 1.76 -> 2.73 mm (docs/registration.md, session 13)
     param_starts: int = 3             # stage-1 starts carried through stage 2, the lowest Chamfer kept: on the
                                       # small world's 6 posed GHUML bodies (calibrated landmarks) 1 start left
                                       # s000_02 at 26.9 mm, 3 starts 5.3 mm; mean 8.5 mm (session 6)
@@ -463,54 +469,104 @@ def _apply(theta, translation, beta, free, step, n_free, prob):
 # ---------------------------------------------------------------------------------------
 def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, stiffness: float,
                rest_prior: np.ndarray | None, anchor: tuple | None = None) -> np.ndarray:
-    """One Gauss-Newton step on [A, X-bar] at a fixed pose: data (linear in X-bar through
-    the posing map), ACAP (eq. 6 linearised), optional L2 pull to ``rest_prior``, optional
-    ``anchor`` = (x (V, 3), unit normals (V, 3)): an L2 on X-bar - x projected on each
-    vertex's tangent plane, weight ``config.tangent_lock`` / V."""
+    """One Gauss-Newton step on [A, X-bar] at a fixed pose: data and surface landmarks
+    (affine in X-bar through the posing map; the joint centres held, or moving with X-bar if
+    ``config.exact_joint_centres``: :func:`_rest_jacobian`), ACAP (eq. 6 linearised), optional L2 pull to ``rest_prior``, optional ``anchor`` = (x
+    (V, 3), unit normals (V, 3)): an L2 on X-bar - x projected on each vertex's tangent
+    plane, weight ``config.tangent_lock`` / V."""
     V = acap.n_vertices
-    M, o = prob.art.linear_map(posed)
     vid, bary, normal, target, weight = rows
-    # residual r = sum_c bary_c n^T (M_c x_c + o_c) - n^T target
-    coef = np.einsum("rc,rd,rcde->rce", bary, normal, M[vid])              # (R, 3 corners, 3)
-    R = len(vid)
-    rr = np.repeat(np.arange(R), 9)
-    cc = 9 * V + (vid[:, :, None] * 3 + np.arange(3)).reshape(-1)
-    Jd = sp.csr_matrix((coef.reshape(-1), (rr, cc)), shape=(R, 12 * V))
-    _, x = acap.split(z)
     r = prob.icp_residuals(posed.vertices, rows[:4])
-    scale = _icp_scale(rows)
-    W = sp.diags(weight / scale)
+    w = weight / _icp_scale(rows)
+    if prob.landmarks.surface:
+        # surface landmarks act on X-bar through the posing map like ICP rows, one per axis
+        tris = np.array([t for t, _, _ in prob.landmarks.surface])
+        L = len(tris)
+        vid = np.concatenate([vid, np.repeat(prob.faces[tris], 3, axis=0)])
+        bary = np.concatenate([bary, np.repeat([b for _, b, _ in prob.landmarks.surface], 3, axis=0)])
+        normal = np.concatenate([normal, np.tile(np.eye(3), (L, 1))])
+        r = np.concatenate([r, prob.landmark_residuals(posed)[:3 * L]])
+        w = np.concatenate([w, np.full(3 * L, prob.landmark_scale)])
+    exact = prob.config.exact_joint_centres
+    Jd, Jt, G = _rest_jacobian(prob.art, posed, vid, bary, normal, centres=exact)
+    _, x = acap.split(z)
     Ja = acap.jacobian(z)
     ra = acap.residuals(z)
-    H = (Jd.T @ W @ Jd) + stiffness * (Ja.T @ Ja)
-    g = Jd.T @ (weight / scale * r) + stiffness * (Ja.T @ ra)
+    H = (Jd.T @ sp.diags(w) @ Jd) + stiffness * (Ja.T @ Ja)
+    g = Jd.T @ (w * r) + stiffness * (Ja.T @ ra)
     diag = np.full(12 * V, 1e-9)
     # vertices a close-up does not see are held by ACAP alone: damp their steps a little so
     # the system stays well conditioned for conjugate gradients
     unseen = np.flatnonzero(~prob.region)
     diag[9 * V + (3 * unseen[:, None] + np.arange(3)).ravel()] += 1e-2 * stiffness
     if rest_prior is not None and prob.config.rest_prior > 0:
-        w = prob.config.rest_prior / V
-        diag[9 * V:] += w
-        g = g + np.concatenate([np.zeros(9 * V), w * (x - rest_prior).ravel()])
+        weight_prior = prob.config.rest_prior / V
+        diag[9 * V:] += weight_prior
+        g = g + np.concatenate([np.zeros(9 * V), weight_prior * (x - rest_prior).ravel()])
     if anchor is not None and prob.config.tangent_lock > 0:
         H, g = _add_tangent_lock(H, g, x, anchor, prob.config.tangent_lock / V)
-    lr = prob.landmark_residuals(posed)
-    if prob.landmarks.surface:
-        # surface landmarks act on X-bar through the posing map like ICP rows
-        tris = np.array([t for t, _, _ in prob.landmarks.surface])
-        bl = np.array([b for _, b, _ in prob.landmarks.surface])
-        lv = prob.faces[tris]
-        coef_l = np.einsum("lc,lcde->ldce", bl, M[lv])                     # (L, 3 dims, 3 corners, 3)
-        L = len(tris)
-        rr = np.repeat(np.arange(3 * L), 9)
-        cc = 9 * V + np.broadcast_to((lv[:, None, :, None] * 3 + np.arange(3)), (L, 3, 3, 3)).reshape(-1)
-        Jl = sp.csr_matrix((coef_l.reshape(-1), (rr, cc)), shape=(3 * L, 12 * V))
-        wl = prob.landmark_scale
-        H = H + wl * (Jl.T @ Jl)
-        g = g + wl * (Jl.T @ lr[:3 * L])
     H = (H + sp.diags(diag)).tocsr()
-    return z + solve_spd(H, -g, rtol=prob.config.cg_rtol)
+    if not exact:
+        return z + solve_spd(H, -g, rtol=prob.config.cg_rtol)
+    operator, diagonal, g = _with_centre_terms(H, g, Jd, Jt, G, w, r, _centre_regressor(prob.art, V))
+    return z + solve_spd(operator, -g, rtol=prob.config.cg_rtol, diagonal=diagonal)
+
+
+def _rest_jacobian(art: Articulation, posed: Posed, vid, bary, normal, centres: bool = True) -> tuple:
+    """Residual rows ``normal_r . sum_c bary_rc X*[vid_rc]`` (R,) as functions of the rest
+    vertices at ``posed``'s fixed pose: (Jd (R, 12V) sparse over [A, X-bar], Jt (R, 3J)
+    sparse over the bones' skinning translations, G (3J, 3J); both None unless ``centres``).
+    The full derivative in X-bar is Jd + Jt G P with P the regressor
+    (:func:`_centre_regressor`): moving X-bar moves the joint centres regressed from it, and
+    with them every bone below. (Holding the centres fixed, the Gauss-Newton step and the
+    re-posed mesh disagree: a forearm deformed towards the scan moves the wrist and the hand
+    with it; from the true angles and rest shape GHUM's noise-free s000_01 hands drift from
+    1.63 / 5.28 to 5.20 / 4.84 mm that way, and stay at 1.39 / 0.57 with the full derivative.)"""
+    V, I = art.skin_weights.shape
+    M, _ = art.linear_map(posed)
+    R = len(vid)
+    coef = np.einsum("rc,rd,rcde->rce", bary, normal, M[vid])              # (R, 3 corners, 3)
+    Jd = sp.csr_matrix((coef.reshape(-1), (np.repeat(np.arange(R), 9), 9 * V + (vid[:, :, None] * 3
+                        + np.arange(3)).reshape(-1))), shape=(R, 12 * V))
+    if not centres:
+        return Jd, None, None
+    # d residual / d t_k = sum_c bary_c w_{vid_c, k} normal (duplicates summed by scipy)
+    weight = bary[:, :, None] * art.skin_weights[vid]                       # (R, 3, I)
+    rows = np.repeat(np.arange(R), 3 * I * 3)
+    cols = (3 * art.skin_joints[vid][..., None] + np.arange(3)).reshape(-1)
+    values = (weight[..., None] * normal[:, None, None, :]).reshape(-1)
+    n_t = 3 * art.skeleton.n_joints
+    Jt = sp.csr_matrix((values, (rows, cols)), shape=(R, n_t))
+    return Jd, Jt, art.translation_map(posed)
+
+
+def _centre_regressor(art: Articulation, V: int) -> sp.csr_matrix:
+    """(3J, 12V) P: the rest joint centres (flattened) as P z of the [A, X-bar] unknowns."""
+    C3 = sp.kron(art.regressor, sp.eye(3), format="csr")
+    return sp.hstack([sp.csr_matrix((C3.shape[0], 9 * V)), C3], format="csr")
+
+
+def _with_centre_terms(H, g, Jd, Jt, G, w, r, P):
+    """The Gauss-Newton system of ``H`` (holding the joint centres fixed) completed with
+    the centres' path (J = Jd + Jt G P, :func:`_rest_jacobian`): (operator, its diagonal,
+    gradient). The added terms are low rank (3J columns), so they stay factored:
+    H + B G P + P^T G^T B^T + P^T K P with B = Jd^T W Jt (12V, 3J) and
+    K = G^T Jt^T W Jt G (3J, 3J)."""
+    WJt = sp.diags(w) @ Jt
+    B = (Jd.T @ WJt).tocsr()
+    K = G.T @ (Jt.T @ WJt).toarray() @ G
+    g = g + P.T @ (G.T @ (Jt.T @ (w * r)))
+    used = np.unique(P.indices)
+    Pu = P[:, used].T.toarray()                                            # (n used, 3J)
+    diagonal = H.diagonal()
+    diagonal[used] += 2 * ((B[used] @ G) * Pu).sum(1) + ((Pu @ K) * Pu).sum(1)
+    BT, PT = B.T.tocsr(), P.T.tocsr()
+
+    def matvec(v):
+        c = P @ v
+        return H @ v + B @ (G @ c) + PT @ (G.T @ (BT @ v) + K @ c)
+
+    return spla.LinearOperator(H.shape, matvec=matvec, dtype=np.float64), diagonal, g
 
 
 def _add_tangent_lock(H, g, x, anchor, weight):
@@ -528,13 +584,15 @@ def _add_tangent_lock(H, g, x, anchor, weight):
     return H, g
 
 
-def solve_spd(H: sp.spmatrix, b: np.ndarray, rtol: float = 1e-4, maxiter: int = 3000) -> np.ndarray:
-    """Solve the symmetric positive definite sparse system ``H x = b`` (n, n) by conjugate
-    gradients with a Jacobi preconditioner, to relative residual ``rtol``. On the GHUM
-    ACAP system (162k unknowns, 3.6M non-zeros) SuperLU's direct solve takes ~40 s CPU; CG
-    takes 2-10 s depending on the stiffness. An inexact Gauss-Newton step is enough: the
-    next round re-linearises (the closest points move anyway)."""
-    d = H.diagonal()
+def solve_spd(H, b: np.ndarray, rtol: float = 1e-4, maxiter: int = 3000,
+              diagonal: np.ndarray | None = None) -> np.ndarray:
+    """Solve the symmetric positive definite system ``H x = b`` (n, n; a sparse matrix, or a
+    LinearOperator with its ``diagonal`` (n,)) by conjugate gradients with a Jacobi
+    preconditioner, to relative residual ``rtol``. On the GHUM ACAP system (162k unknowns,
+    3.6M non-zeros) SuperLU's direct solve takes ~40 s CPU; CG takes 2-10 s depending on the
+    stiffness. An inexact Gauss-Newton step is enough: the next round re-linearises (the
+    closest points move anyway)."""
+    d = H.diagonal() if diagonal is None else diagonal
     d = np.where(d > 0, d, 1.0)
     M = spla.LinearOperator(H.shape, matvec=lambda v: v / d, dtype=np.float64)
     x, _ = spla.cg(H, b, rtol=rtol, maxiter=maxiter, M=M)

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 import drjit as dr
-from ghum_dr.model_drjit import Float, Params, TensorXf, _aligned_float
+from ghum_dr.model_drjit import Float, Params, _aligned_float
 from ghum_dr.train.losses import _vertex_norms
 
 FIELDS = ("theta", "translation", "beta_b", "beta_f")
