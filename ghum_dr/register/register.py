@@ -145,8 +145,9 @@ class RegisterConfig:
                                       # (:func:`_rest_jacobian`); off, they hold the centres, which the re-posed
                                       # mesh then does not. On: noise-free world hands 3.31 / 3.59 / 3.09 / 4.56
                                       # -> 3.10 / 2.91 / 2.45 / 4.34 mm (GHUML, GHUM s000_01 / 02), but GHUM
-                                      # bodies take ~30% longer and a partial posed scan's head with the rest
-                                      # prior went 1.76 -> 2.73 mm (docs/registration.md, session 13)
+                                      # bodies take ~30% longer, and the unattached eyeballs drift further
+                                      # (a partial posed scan's head with the fused rest prior: 1.76 -> 2.73 mm;
+                                      # docs/registration.md, session 13)
     param_starts: int = 3             # stage-1 starts carried through stage 2, the lowest Chamfer kept: on the
                                       # small world's 6 posed GHUML bodies (calibrated landmarks) 1 start left
                                       # s000_02 at 26.9 mm, 3 starts 5.3 mm; mean 8.5 mm (session 6)
