@@ -472,9 +472,10 @@ def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, st
                rest_prior: np.ndarray | None, anchor: tuple | None = None) -> np.ndarray:
     """One Gauss-Newton step on [A, X-bar] at a fixed pose: data and surface landmarks
     (affine in X-bar through the posing map; the joint centres held, or moving with X-bar if
-    ``config.exact_joint_centres``: :func:`_rest_jacobian`), ACAP (eq. 6 linearised), optional L2 pull to ``rest_prior``, optional ``anchor`` = (x
-    (V, 3), unit normals (V, 3)): an L2 on X-bar - x projected on each vertex's tangent
-    plane, weight ``config.tangent_lock`` / V."""
+    ``config.exact_joint_centres``: :func:`_rest_jacobian`), ACAP (eq. 6 linearised),
+    optional L2 pull to ``rest_prior``, optional ``anchor`` = (x (V, 3), unit normals
+    (V, 3)): an L2 on X-bar - x projected on each vertex's tangent plane, weight
+    ``config.tangent_lock`` / V."""
     V = acap.n_vertices
     vid, bary, normal, target, weight = rows
     r = prob.icp_residuals(posed.vertices, rows[:4])
