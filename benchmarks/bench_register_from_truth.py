@@ -40,10 +40,11 @@ def truth_start(model, item):
     scan, _ = prepare_scan(Scan(s.points, s.normals, s.colors, s.faces), kind="body", units="m")
     rest = a["expressed_rest_ghum_vertices"]
     truth = t.ghum_vertices if model.family == "ghum" else t.ghuml_vertices
-    if model.family == "ghuml":
+    if model.family == "ghuml":   # the rest shape carried onto GHUML as the world carries its truth
+        from ghum_dr.template import ghuml
         from ghum_dr.template.mesh import ghum_mesh
-        corners = ghum_mesh().triangles[np.asarray(model.arrays["correspondence_triangle"])]
-        rest = np.einsum("vc,vcd->vd", np.asarray(model.arrays["correspondence_barycentric"], float), rest[corners])
+        from ghum_dr.world.generate import shipped_ghuml_correspondence
+        rest = ghuml.transfer(rest, shipped_ghuml_correspondence(), ghum_mesh().triangles)
     theta = np.asarray(a["theta"], float)
     art = Articulation(model)
     translation = a["translation"] + (truth - art.pose(rest, theta, a["translation"]).vertices).mean(0)

@@ -557,12 +557,12 @@ def _with_centre_terms(H, g, Jd, Jt, G, w, r, P):
     WJt = sp.diags(w) @ Jt
     B = (Jd.T @ WJt).tocsr()
     K = G.T @ (Jt.T @ WJt).toarray() @ G
-    g = g + P.T @ (G.T @ (Jt.T @ (w * r)))
+    BT, PT = B.T.tocsr(), P.T.tocsr()
+    g = g + PT @ (G.T @ (Jt.T @ (w * r)))
     used = np.unique(P.indices)
     Pu = P[:, used].T.toarray()                                            # (n used, 3J)
     diagonal = H.diagonal()
     diagonal[used] += 2 * ((B[used] @ G) * Pu).sum(1) + ((Pu @ K) * Pu).sum(1)
-    BT, PT = B.T.tocsr(), P.T.tocsr()
 
     def matvec(v):
         c = P @ v
