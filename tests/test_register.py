@@ -74,7 +74,7 @@ def test_rest_jacobian_moves_the_joint_centres_with_the_rest_shape(ghuml_artist,
     vid = np.asarray(ghuml_artist.faces)[rng.integers(0, len(ghuml_artist.faces), 60)]
     bary, normal = rng.dirichlet(np.ones(3), 60), rng.normal(size=(60, 3))
     Jd, Jt, G = _rest_jacobian(art, art.pose(rest, theta, translation), vid, bary, normal)
-    full = (Jd + Jt @ sp.csr_matrix(G) @ _centre_regressor(art, V))[:, 9 * V:].toarray()
+    full = (Jd + Jt @ sp.csr_matrix(G) @ _centre_regressor(art))[:, 9 * V:].toarray()
 
     def rows(x):
         return np.einsum("rc,rd,rcd->r", bary, normal, art.pose(x, theta, translation).vertices[vid])
@@ -91,9 +91,24 @@ def test_rest_jacobian_moves_the_joint_centres_with_the_rest_shape(ghuml_artist,
     assert np.abs(held - full[:, read]).max() > 1e-2
 
 
+def test_the_exact_step_holds_the_eyeball_joints(ghuml_artist):
+    """The joints regressed from the unattached eyeballs are exactly the eye and eyelid
+    joints; their rows of the held regressor are zero, every other row is unchanged."""
+    from ghum_dr.register.register import _centre_regressor, detached_joints
+
+    art = Articulation(ghuml_artist)
+    held = detached_joints(art, np.asarray(ghuml_artist.faces))
+    names = {ghuml_artist.skeleton.joints[j].name for j in np.flatnonzero(held)}
+    assert names == {"eye_l", "eye_r", "eyelid_l", "eyelid_r"}
+    full, partial = _centre_regressor(art).toarray(), _centre_regressor(art, held).toarray()
+    rows = np.repeat(held, 3)
+    assert np.abs(partial[rows]).max() == 0 and np.array_equal(partial[~rows], full[~rows])
+
+
 def test_centre_terms_complete_the_explicit_system(rng):
     """The factored operator of :func:`_with_centre_terms` equals the explicit normal matrix
-    of J = Jd + Jt G P (and its diagonal and gradient), on a small random system."""
+    of J = Jd + Jt G P (and its diagonal, its gradient and its coarse projection Z^T H Z),
+    on a small random system."""
     from ghum_dr.register.register import _with_centre_terms
 
     R, n, k = 40, 30, 6
@@ -104,12 +119,14 @@ def test_centre_terms_complete_the_explicit_system(rng):
     w, r = rng.uniform(0.5, 2, R), rng.normal(size=R)
     H = (Jd.T @ sp.diags(w) @ Jd + sp.eye(n)).tocsr()
     g = Jd.T @ (w * r)
-    operator, diagonal, gradient = _with_centre_terms(H, g, Jd, Jt, G, w, r, P)
+    Z = sp.random(n, 5, density=0.4, random_state=5, format="csr")
+    operator, diagonal, gradient, coarse = _with_centre_terms(H, g, Jd, Jt, G, w, r, P, Z)
     J = Jd.toarray() + Jt.toarray() @ G @ P.toarray()
     explicit = J.T @ np.diag(w) @ J + np.eye(n)
     np.testing.assert_allclose(operator @ np.eye(n), explicit, atol=1e-12)
     np.testing.assert_allclose(diagonal, np.diag(explicit), atol=1e-12)
     np.testing.assert_allclose(gradient, J.T @ (w * r), atol=1e-12)
+    np.testing.assert_allclose(coarse, Z.toarray().T @ explicit @ Z.toarray(), atol=1e-12)
 
 
 def test_closest_points_match_brute_force(ghuml_artist, rng):

@@ -2,13 +2,11 @@
 conjugate-gradient solve of the ACAP stage."""
 import numpy as np
 import pytest
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 import trimesh
 from scipy.spatial.transform import Rotation
 
 from ghum_dr.register import RegisterConfig, Scan, register_scan
-from ghum_dr.register.register import _principal_axis_rotations, _vertex_areas, solve_spd
+from ghum_dr.register.register import _principal_axis_rotations, _vertex_areas
 
 
 def test_principal_axes_find_a_rotated_cloud(rng):
@@ -46,18 +44,6 @@ def test_vertex_areas_share_out_the_triangle_areas():
     assert np.isclose(areas.sum(), mesh.area)
 
 
-def test_solve_spd_matches_a_direct_solve(rng):
-    n = 600
-    A = sp.random(n, n, density=0.01, random_state=1) + sp.eye(n)
-    H = (A.T @ A + 1e-3 * sp.eye(n)).tocsr()
-    b = rng.normal(size=n)
-    direct = spla.spsolve(H.tocsc(), b)
-    np.testing.assert_allclose(solve_spd(H, b, rtol=1e-10), direct, rtol=1e-6, atol=1e-8)
-    operator = spla.aslinearoperator(H)
-    np.testing.assert_allclose(solve_spd(operator, b, rtol=1e-10, diagonal=H.diagonal()), direct, rtol=1e-6, atol=1e-8)
-
-
-@pytest.mark.slow
 def test_hand_closeup_without_landmarks(ghuml_artist):
     """A fisted left hand, turned arbitrarily, scanned alone (no landmarks: MediaPipe finds
     no hand in renders of a lone fist): the principal-axes / hand-pose starts register it."""

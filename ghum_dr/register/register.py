@@ -18,7 +18,7 @@ scipy.sparse), closest points re-computed from spatial indices at every outer it
    rounds at the last stiffness each vertex may move along its normal but hardly along the
    surface (``tangent_lock``), so the correspondence the stiffer rounds found stays while
    the mesh fits the surface closely; each Gauss-Newton system is solved by conjugate
-   gradients (:func:`solve_spd`).
+   gradients with a coarse level of per-bone affine maps (:mod:`ghum_dr.register.solver`).
 
 Data terms (eq. 2): point-to-plane residuals ``n . (B_i(X*) - Y_i)`` from scan points to
 their closest points on the posed mesh (n: mesh normal there), plus the reverse direction
@@ -41,12 +41,14 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from ghum_dr.register.acap import ACAP, mesh_edges
 from ghum_dr.register.articulation import Articulation, Posed
 from ghum_dr.register.closest import MeshIndex, vertex_normals
 from ghum_dr.register.scan import Scan, prepare_scan
+from ghum_dr.register.solver import bone_affine_basis, solve_spd
 
 REGIONS = ("body", "head", "hand_l", "hand_r")
 # A finger's distal joint (DIP) flexes about 2/3 as far as its middle joint (PIP): one
@@ -469,13 +471,14 @@ def _apply(theta, translation, beta, free, step, n_free, prob):
 # Free-form ACAP shape step (stage 3)
 # ---------------------------------------------------------------------------------------
 def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, stiffness: float,
-               rest_prior: np.ndarray | None, anchor: tuple | None = None) -> np.ndarray:
+               rest_prior: np.ndarray | None, anchor: tuple | None, coarse_basis: sp.csr_matrix) -> np.ndarray:
     """One Gauss-Newton step on [A, X-bar] at a fixed pose: data and surface landmarks
     (affine in X-bar through the posing map; the joint centres held, or moving with X-bar if
     ``config.exact_joint_centres``: :func:`_rest_jacobian`), ACAP (eq. 6 linearised),
     optional L2 pull to ``rest_prior``, optional ``anchor`` = (x (V, 3), unit normals
     (V, 3)): an L2 on X-bar - x projected on each vertex's tangent plane, weight
-    ``config.tangent_lock`` / V."""
+    ``config.tangent_lock`` / V. Solved by two-level conjugate gradients over
+    ``coarse_basis`` (12V, m) (:mod:`ghum_dr.register.solver`)."""
     V = acap.n_vertices
     vid, bary, normal, target, weight = rows
     r = prob.icp_residuals(posed.vertices, rows[:4])
@@ -508,10 +511,12 @@ def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, st
     if anchor is not None and prob.config.tangent_lock > 0:
         H, g = _add_tangent_lock(H, g, x, anchor, prob.config.tangent_lock / V)
     H = (H + sp.diags(diag)).tocsr()
+    Z = coarse_basis
     if not exact:
-        return z + solve_spd(H, -g, rtol=prob.config.cg_rtol)
-    operator, diagonal, g = _with_centre_terms(H, g, Jd, Jt, G, w, r, _centre_regressor(prob.art, V))
-    return z + solve_spd(operator, -g, rtol=prob.config.cg_rtol, diagonal=diagonal)
+        coarse = (Z, (Z.T @ (H @ Z)).toarray())
+        return z + solve_spd(H, -g, rtol=prob.config.cg_rtol, coarse=coarse)
+    operator, diagonal, g, E = _with_centre_terms(H, g, Jd, Jt, G, w, r, _centre_regressor(prob.art, detached_joints(prob.art, prob.faces)), Z)
+    return z + solve_spd(operator, -g, rtol=prob.config.cg_rtol, diagonal=diagonal, coarse=(Z, E))
 
 
 def _rest_jacobian(art: Articulation, posed: Posed, vid, bary, normal, centres: bool = True) -> tuple:
@@ -542,18 +547,36 @@ def _rest_jacobian(art: Articulation, posed: Posed, vid, bary, normal, centres: 
     return Jd, Jt, art.translation_map(posed)
 
 
-def _centre_regressor(art: Articulation, V: int) -> sp.csr_matrix:
-    """(3J, 12V) P: the rest joint centres (flattened) as P z of the [A, X-bar] unknowns."""
-    C3 = sp.kron(art.regressor, sp.eye(3), format="csr")
+def _centre_regressor(art: Articulation, held: np.ndarray | None = None) -> sp.csr_matrix:
+    """(3J, 12V) P: the rest joint centres (flattened) as P z of the [A, X-bar] unknowns;
+    the rows of the ``held`` joints ((J,) bool) are zero."""
+    V = art.skin_weights.shape[0]
+    C = sp.csr_matrix(art.regressor)
+    if held is not None:
+        C = sp.diags((~held).astype(float)) @ C
+    C3 = sp.kron(C, sp.eye(3), format="csr")
     return sp.hstack([sp.csr_matrix((C3.shape[0], 9 * V)), C3], format="csr")
 
 
-def _with_centre_terms(H, g, Jd, Jt, G, w, r, P):
+def detached_joints(art: Articulation, faces: np.ndarray) -> np.ndarray:
+    """(J,) bool: the joints regressed from mesh components apart from the main surface (the
+    eyeballs: eye and eyelid joints). The exact ACAP step holds their centres: no ACAP edge
+    ties an eyeball to the head, so a coupled eyelid centre would make its eyeball a free
+    handle on the eyelid skin (session 13's partial-scan test: eyeballs 63 mm off that way,
+    13 mm held)."""
+    V = art.skin_weights.shape[0]
+    graph = sp.coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, 1).ravel())), shape=(V, V))
+    _, component = connected_components(graph, directed=False)
+    detached = (component != np.bincount(component).argmax()).astype(float)
+    return (abs(sp.csr_matrix(art.regressor)) @ detached) > 0
+
+
+def _with_centre_terms(H, g, Jd, Jt, G, w, r, P, Z=None):
     """The Gauss-Newton system of ``H`` (holding the joint centres fixed) completed with
     the centres' path (J = Jd + Jt G P, :func:`_rest_jacobian`): (operator, its diagonal,
-    gradient). The added terms are low rank (3J columns), so they stay factored:
-    H + B G P + P^T G^T B^T + P^T K P with B = Jd^T W Jt (12V, 3J) and
-    K = G^T Jt^T W Jt G (3J, 3J)."""
+    gradient, Z^T operator Z (m, m) for a coarse basis ``Z`` (12V, m) or None). The added
+    terms are low rank (3J columns), so they stay factored: H + B G P + P^T G^T B^T + P^T K P
+    with B = Jd^T W Jt (12V, 3J) and K = G^T Jt^T W Jt G (3J, 3J)."""
     WJt = sp.diags(w) @ Jt
     B = (Jd.T @ WJt).tocsr()
     K = G.T @ (Jt.T @ WJt).toarray() @ G
@@ -568,7 +591,11 @@ def _with_centre_terms(H, g, Jd, Jt, G, w, r, P):
         c = P @ v
         return H @ v + B @ (G @ c) + PT @ (G.T @ (BT @ v) + K @ c)
 
-    return spla.LinearOperator(H.shape, matvec=matvec, dtype=np.float64), diagonal, g
+    E = None
+    if Z is not None:
+        PZ, ZBG = (P @ Z).toarray(), (Z.T @ B).toarray() @ G
+        E = (Z.T @ (H @ Z)).toarray() + ZBG @ PZ + PZ.T @ ZBG.T + PZ.T @ K @ PZ
+    return spla.LinearOperator(H.shape, matvec=matvec, dtype=np.float64), diagonal, g, E
 
 
 def _add_tangent_lock(H, g, x, anchor, weight):
@@ -584,21 +611,6 @@ def _add_tangent_lock(H, g, x, anchor, weight):
     g = g.copy()
     g[9 * V:] += weight * np.einsum("vij,vj->vi", P, x - x_anchor).ravel()
     return H, g
-
-
-def solve_spd(H, b: np.ndarray, rtol: float = 1e-4, maxiter: int = 3000,
-              diagonal: np.ndarray | None = None) -> np.ndarray:
-    """Solve the symmetric positive definite system ``H x = b`` (n, n; a sparse matrix, or a
-    LinearOperator with its ``diagonal`` (n,)) by conjugate gradients with a Jacobi
-    preconditioner, to relative residual ``rtol``. On the GHUM ACAP system (162k unknowns,
-    3.6M non-zeros) SuperLU's direct solve takes ~40 s CPU; CG takes 2-10 s depending on the
-    stiffness. An inexact Gauss-Newton step is enough: the next round re-linearises (the
-    closest points move anyway)."""
-    d = H.diagonal() if diagonal is None else diagonal
-    d = np.where(d > 0, d, 1.0)
-    M = spla.LinearOperator(H.shape, matvec=lambda v: v / d, dtype=np.float64)
-    x, _ = spla.cg(H, b, rtol=rtol, maxiter=maxiter, M=M)
-    return x
 
 
 def _check_template(model) -> None:
@@ -706,6 +718,7 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     z = ACAP.identity(x0)
     A, rest = acap.split(z)
     anchor = None
+    coarse_basis = bone_affine_basis(prob.art.skin_joints, prob.art.skin_weights, x0)
     for k in range(config.acap_rounds):
         step = min(k, len(config.acap_stiffness) - 1)
         final = step == len(config.acap_stiffness) - 1      # the rounds at the last stiffness
@@ -719,7 +732,8 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
         if final and anchor is None:
             locked = ~(model.hand_l_mask | model.hand_r_mask)
             anchor = (rest.copy(), vertex_normals(rest, prob.faces) * locked[:, None])
-        z = _acap_step(prob, acap, z, posed, rows, stiffness, rest_prior, anchor if final else None)
+        z = _acap_step(prob, acap, z, posed, rows, stiffness, rest_prior, anchor if final else None,
+                       coarse_basis)
         A, rest = acap.split(z)
         history.append({"stage": "acap", "iteration": k, "stiffness": stiffness,
                         "acap_energy": acap.energy(z), "n_rows": int(len(rows[0]))})
