@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 import trimesh
 
 from ghum_dr.register import RegisterConfig, Registration, Scan, register_scan
@@ -15,6 +16,7 @@ from ghum_dr.register.fusion import (FusionConfig, FusionError, RestShape, Shape
 from ghum_dr.register.metrics import region_masks
 from ghum_dr.register.register import _Problem
 from ghum_dr.register.rest_skeleton import MIRROR, AugmentedLagrangian, RestSkeleton
+from ghum_dr.register.solver import bone_affine_basis
 
 
 @pytest.fixture(scope="module")
@@ -136,6 +138,10 @@ def test_data_block_is_the_posed_icp_residual_and_fused_gradient_matches_fd(ghum
         d = rng.standard_normal(len(z))
         fd = (system.lagrangian(z + eps * d) - system.lagrangian(z - eps * d)) / (2 * eps)
         assert np.isclose(fd, g @ d, rtol=1e-5), (fd, g @ d)
+    # a Gauss-Newton step by two-level conjugate gradients is the direct solve's
+    direct = z - spla.spsolve(system.hessian(z).tocsc(), g)
+    system.coarse_basis = bone_affine_basis(prob.art.skin_joints, prob.art.skin_weights, x0)
+    np.testing.assert_allclose(system.solve(z, 1)[9 * len(x0):], direct[9 * len(x0):], atol=1e-7)
 
 
 def test_bad_input(ghuml_artist):

@@ -40,7 +40,6 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from ghum_dr.register.acap import ACAP, mesh_edges
@@ -48,6 +47,7 @@ from ghum_dr.register.register import (Landmarks, RegisterConfig, Registration, 
                                        register_scan)
 from ghum_dr.register.rest_skeleton import AugmentedLagrangian, RestSkeleton
 from ghum_dr.register.scan import Scan, prepare_scan
+from ghum_dr.register.solver import bone_affine_basis, solve_spd
 
 KINDS = ("body", "head", "hand_l", "hand_r")
 
@@ -160,8 +160,9 @@ class ShapeSystem:
     against finite differences of :meth:`lagrangian`)."""
 
     def __init__(self, acap: ACAP, skeleton: RestSkeleton, blocks: list, stiffness: float, bone_weight: float,
-                 constraints: AugmentedLagrangian | None = None):
+                 constraints: AugmentedLagrangian | None = None, coarse_basis: sp.csr_matrix | None = None):
         self.acap, self.skeleton, self.blocks = acap, skeleton, blocks
+        self.coarse_basis = coarse_basis  # (12V, m) for the solver's coarse level (:mod:`ghum_dr.register.solver`)
         self.stiffness, self.bone_weight, self.constraints = stiffness, bone_weight, constraints
         self.last_violation = None       # |h| (m) after the last step of :meth:`solve`
         V = acap.n_vertices
@@ -205,14 +206,20 @@ class ShapeSystem:
             Hx = Hx + self.constraints.hessian()
         E = self._embed
         H = 2 * self.stiffness * (Ja.T @ Ja) + E @ Hx @ E.T
-        return (H + sp.diags(np.full(12 * V, 1e-12 * H.diagonal().max()))).tocsc()
+        return (H + sp.diags(np.full(12 * V, 1e-12 * H.diagonal().max()))).tocsr()
 
     def solve(self, z: np.ndarray, steps: int) -> np.ndarray:
-        """``steps`` Gauss-Newton steps from z (sparse direct solves), each followed by a
-        multiplier update; returns the new z. (Re-using one factorisation for several steps
-        diverged: the first step changes the conformal term's Hessian too much.)"""
+        """``steps`` Gauss-Newton steps from z, each followed by a multiplier update; returns
+        the new z. Each step is solved by two-level conjugate gradients to a relative
+        residual of 1e-8 (the direct solve's step to ~1e-7; on GHUML 2-3x faster than
+        SuperLU)."""
         for _ in range(steps):
-            z = z - spla.spsolve(self.hessian(z), self.gradient(z))
+            H = self.hessian(z)
+            coarse = None
+            if self.coarse_basis is not None:
+                Z = self.coarse_basis
+                coarse = (Z, (Z.T @ (H @ Z)).toarray())
+            z = z + solve_spd(H, -self.gradient(z), rtol=1e-8, maxiter=10000, coarse=coarse)
             if self.constraints is not None:
                 self.last_violation = self.constraints.update(self.acap.split(z)[1].ravel())
         return z
@@ -289,6 +296,7 @@ def fuse_rest_shape(scans: list, model, config: FusionConfig | None = None,
     t0 = time.perf_counter()
     acap = ACAP(reference, mesh_edges(model.quads), weights=_acap_weights(reference, model, config.register))
     z = np.concatenate([body_registration.affine.reshape(-1), (rest).ravel()])
+    coarse_basis = bone_affine_basis(problems[0].art.skin_joints, problems[0].art.skin_weights, reference)
     constraints = AugmentedLagrangian(skeleton.constraint_matrix, skeleton.constraint_target, config.penalty)
     history = [{"stage": "start", **skeleton.violation(rest)}]
     gate = config.register.gate_end
@@ -302,7 +310,7 @@ def fuse_rest_shape(scans: list, model, config: FusionConfig | None = None,
             posed = prob.art.pose(rest, theta, translation)
             rows = prob.icp_rows(posed, prob.sample(None if last else config.register.sample_points), gate, True)
             blocks.append(data_block(prob, posed, rows, config.scan_weights.get(s.kind, 1.0)))
-        system = ShapeSystem(acap, skeleton, blocks, stiffness, config.bone_weight, constraints)
+        system = ShapeSystem(acap, skeleton, blocks, stiffness, config.bone_weight, constraints, coarse_basis)
         z = system.solve(z, config.al_steps)
         norm = system.last_violation
         constraints.adapt(norm)

@@ -143,13 +143,11 @@ class RegisterConfig:
                                       # head: 3e-5 gives ICP 0.32 / vertex error 3.9 mm, 3e-4 0.39 / 2.9 mm
     acap_pose_iterations: int = 1     # pose LM iterations after each ACAP round
     cg_rtol: float = 1e-4             # relative residual of the ACAP stage's conjugate-gradient solve
-    exact_joint_centres: bool = False  # the ACAP steps see that X-bar moves the joint centres regressed from it
-                                      # (:func:`_rest_jacobian`); off, they hold the centres, which the re-posed
-                                      # mesh then does not. On: noise-free world hands 3.31 / 3.59 / 3.09 / 4.56
-                                      # -> 3.10 / 2.91 / 2.45 / 4.34 mm (GHUML, GHUM s000_01 / 02), but GHUM
-                                      # bodies take ~30% longer, and the unattached eyeballs drift further
-                                      # (a partial posed scan's head with the fused rest prior: 1.76 -> 2.73 mm;
-                                      # docs/registration.md, session 13)
+    exact_joint_centres: bool = True   # the ACAP steps see that X-bar moves the joint centres regressed from it
+                                      # (:func:`_rest_jacobian`; the eyeball-regressed joints held); off, they
+                                      # hold all centres, which the re-posed mesh then does not. Noise-free world
+                                      # hands, GHUML / GHUM s000_01 / 02: off 2.56 / 3.39 / 2.91 / 3.40 mm, on
+                                      # 2.60 / 2.98 / 2.50 / 3.11 at the same speed (docs/registration.md, session 14)
     param_starts: int = 3             # stage-1 starts carried through stage 2, the lowest Chamfer kept: on the
                                       # small world's 6 posed GHUML bodies (calibrated landmarks) 1 start left
                                       # s000_02 at 26.9 mm, 3 starts 5.3 mm; mean 8.5 mm (session 6)
