@@ -4,7 +4,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import trimesh
 
@@ -14,7 +13,7 @@ from ghum_dr.register.articulation import Articulation
 from ghum_dr.register.fusion import (FusionConfig, FusionError, RestShape, ShapeSystem, SubjectScan, data_block,
                                      fuse_rest_shape, register_posed)
 from ghum_dr.register.metrics import region_masks
-from ghum_dr.register.register import _Problem
+from ghum_dr.register.register import _Problem, detached_vertices
 from ghum_dr.register.rest_skeleton import MIRROR, AugmentedLagrangian, RestSkeleton
 from ghum_dr.register.solver import bone_affine_basis
 
@@ -190,13 +189,7 @@ def subject(ghuml_artist):
 
 
 def _eyeballs(model):
-    """(V,) bool: the vertices off the template's main surface component (the eyeballs)."""
-    from scipy.sparse.csgraph import connected_components
-
-    f = np.asarray(model.faces)
-    graph = sp.coo_matrix((np.ones(f.size), (f.ravel(), np.roll(f, 1, 1).ravel())), shape=(model.n_vertices,) * 2)
-    _, component = connected_components(graph, directed=False)
-    return component != np.bincount(component).argmax()
+    return detached_vertices(np.asarray(model.faces), model.n_vertices)
 
 
 def rest_error_mm(x, truth, mask):

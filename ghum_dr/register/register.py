@@ -35,6 +35,7 @@ towards the subject's rest shape, which is then also the ACAP reference.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 import warnings
 
@@ -212,6 +213,11 @@ class _Problem:
         self.region = _region_mask(model, kind)
         self.coupling = np.pad(finger_coupling(model.skeleton), ((0, 0), (0, 3)))   # over [theta, translation]
         self.landmark_scale = config.landmark_weight   # current landmark weight (annealed)
+
+    @functools.cached_property
+    def centre_regressor(self) -> sp.csr_matrix:
+        """(3J, 12V) P of the exact ACAP step (:func:`_centre_regressor`), the eyeball joints held."""
+        return _centre_regressor(self.art, detached_joints(self.art, self.faces))
 
     def sample(self, n: int | None) -> np.ndarray:
         N = len(self.scan.points)
@@ -513,7 +519,7 @@ def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, st
     if not exact:
         coarse = (Z, (Z.T @ (H @ Z)).toarray())
         return z + solve_spd(H, -g, rtol=prob.config.cg_rtol, coarse=coarse)
-    operator, diagonal, g, E = _with_centre_terms(H, g, Jd, Jt, G, w, r, _centre_regressor(prob.art, detached_joints(prob.art, prob.faces)), Z)
+    operator, diagonal, g, E = _with_centre_terms(H, g, Jd, Jt, G, w, r, prob.centre_regressor, Z)
     return z + solve_spd(operator, -g, rtol=prob.config.cg_rtol, diagonal=diagonal, coarse=(Z, E))
 
 
@@ -562,11 +568,17 @@ def detached_joints(art: Articulation, faces: np.ndarray) -> np.ndarray:
     ties an eyeball to the head, so a coupled eyelid centre would make its eyeball a free
     handle on the eyelid skin (session 13's partial-scan test: eyeballs 63 mm off that way,
     13 mm held)."""
-    V = art.skin_weights.shape[0]
-    graph = sp.coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, 1).ravel())), shape=(V, V))
-    _, component = connected_components(graph, directed=False)
-    detached = (component != np.bincount(component).argmax()).astype(float)
+    detached = detached_vertices(faces, art.skin_weights.shape[0]).astype(float)
     return (abs(sp.csr_matrix(art.regressor)) @ detached) > 0
+
+
+def detached_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V,) bool: the vertices off the mesh's largest connected component (the templates'
+    eyeballs)."""
+    graph = sp.coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, 1).ravel())),
+                          shape=(n_vertices, n_vertices))
+    _, component = connected_components(graph, directed=False)
+    return component != np.bincount(component).argmax()
 
 
 def _with_centre_terms(H, g, Jd, Jt, G, w, r, P, Z=None):
