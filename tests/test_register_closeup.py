@@ -1,5 +1,4 @@
-"""Landmark-free close-up starts (principal axes + hand-pose library) and the sparse
-conjugate-gradient solve of the ACAP stage."""
+"""Landmark-free close-up starts (principal axes + hand-pose library)."""
 import numpy as np
 import pytest
 import trimesh
@@ -44,6 +43,7 @@ def test_vertex_areas_share_out_the_triangle_areas():
     assert np.isclose(areas.sum(), mesh.area)
 
 
+@pytest.mark.slow
 def test_hand_closeup_without_landmarks(ghuml_artist):
     """A fisted left hand, turned arbitrarily, scanned alone (no landmarks: MediaPipe finds
     no hand in renders of a lone fist): the principal-axes / hand-pose starts register it."""

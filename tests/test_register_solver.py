@@ -19,8 +19,10 @@ def test_solve_spd_matches_a_direct_solve(rng):
     operator = spla.aslinearoperator(H)
     np.testing.assert_allclose(solve_spd(operator, b, rtol=1e-10, diagonal=H.diagonal()), direct, rtol=1e-6, atol=1e-8)
     Z = sp.random(n, 12, density=0.2, random_state=5, format="csr")
-    coarse = (Z, (Z.T @ (H @ Z)).toarray())
-    np.testing.assert_allclose(solve_spd(H, b, rtol=1e-10, coarse=coarse), direct, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(solve_spd(H, b, rtol=1e-10, coarse=Z), direct, rtol=1e-6, atol=1e-8)
+    E = (Z.T @ (H @ Z)).toarray()
+    np.testing.assert_allclose(solve_spd(operator, b, rtol=1e-10, diagonal=H.diagonal(), coarse=Z, coarse_matrix=E),
+                               direct, rtol=1e-6, atol=1e-8)
 
 
 def test_coarse_level_removes_the_soft_modes(rng):
@@ -34,9 +36,8 @@ def test_coarse_level_removes_the_soft_modes(rng):
     Z = sp.csr_matrix(Q[:, :k])
     b = rng.normal(size=n)
     exact = Q @ ((Q.T @ b) / eigenvalues)
-    coarse = (Z, (Z.T @ (H @ Z)).toarray())
     jacobi = solve_spd(H, b, rtol=1e-12, maxiter=20)
-    two_level = solve_spd(H, b, rtol=1e-12, maxiter=20, coarse=coarse)
+    two_level = solve_spd(H, b, rtol=1e-12, maxiter=20, coarse=Z)
     error = lambda x: np.linalg.norm(x - exact) / np.linalg.norm(exact)
     assert error(two_level) < 1e-6
     assert error(jacobi) > 1e-2

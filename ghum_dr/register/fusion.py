@@ -214,12 +214,8 @@ class ShapeSystem:
         residual of 1e-8 (the direct solve's step to ~1e-7; on GHUML 2-3x faster than
         SuperLU)."""
         for _ in range(steps):
-            H = self.hessian(z)
-            coarse = None
-            if self.coarse_basis is not None:
-                Z = self.coarse_basis
-                coarse = (Z, (Z.T @ (H @ Z)).toarray())
-            z = z + solve_spd(H, -self.gradient(z), rtol=1e-8, maxiter=10000, coarse=coarse)
+            z = z + solve_spd(self.hessian(z), -self.gradient(z), rtol=1e-8, maxiter=10000,
+                              coarse=self.coarse_basis)
             if self.constraints is not None:
                 self.last_violation = self.constraints.update(self.acap.split(z)[1].ravel())
         return z

@@ -515,12 +515,12 @@ def _acap_step(prob: _Problem, acap: ACAP, z: np.ndarray, posed: Posed, rows, st
     if anchor is not None and prob.config.tangent_lock > 0:
         H, g = _add_tangent_lock(H, g, x, anchor, prob.config.tangent_lock / V)
     H = (H + sp.diags(diag)).tocsr()
-    Z = coarse_basis
     if not exact:
-        coarse = (Z, (Z.T @ (H @ Z)).toarray())
-        return z + solve_spd(H, -g, rtol=prob.config.cg_rtol, coarse=coarse)
-    operator, diagonal, g, E = _with_centre_terms(H, g, Jd, Jt, G, w, r, prob.centre_regressor, Z)
-    return z + solve_spd(operator, -g, rtol=prob.config.cg_rtol, diagonal=diagonal, coarse=(Z, E))
+        return z + solve_spd(H, -g, rtol=prob.config.cg_rtol, coarse=coarse_basis)
+    operator, diagonal, g, E = _with_centre_terms(H, g, Jd, Jt, G, w, r, prob.centre_regressor,
+                                                  coarse_basis)
+    return z + solve_spd(operator, -g, rtol=prob.config.cg_rtol, diagonal=diagonal, coarse=coarse_basis,
+                         coarse_matrix=E)
 
 
 def _rest_jacobian(art: Articulation, posed: Posed, vid, bary, normal, centres: bool = True) -> tuple:

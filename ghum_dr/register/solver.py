@@ -47,11 +47,13 @@ def bone_affine_basis(skin_joints: np.ndarray, skin_weights: np.ndarray, x_ref: 
 
 
 def solve_spd(H, b: np.ndarray, rtol: float = 1e-4, maxiter: int = 3000,
-              diagonal: np.ndarray | None = None, coarse: tuple | None = None) -> np.ndarray:
+              diagonal: np.ndarray | None = None, coarse: sp.spmatrix | None = None,
+              coarse_matrix: np.ndarray | None = None) -> np.ndarray:
     """Solve the symmetric positive definite system ``H x = b`` (n, n; a sparse matrix, or a
     LinearOperator with its ``diagonal`` (n,)) by conjugate gradients to relative residual
-    ``rtol``. The preconditioner is Jacobi, plus, with ``coarse`` = (Z (n, m) sparse,
-    E = Z^T H Z (m, m)), the coarse-level correction Z E^-1 Z^T. On the GHUM ACAP system
+    ``rtol``. The preconditioner is Jacobi, plus, with a ``coarse`` basis Z (n, m) sparse,
+    the coarse-level correction Z E^-1 Z^T, E = Z^T H Z (m, m): ``coarse_matrix``, or
+    computed here when H is a sparse matrix. On the GHUM ACAP system
     (162k unknowns, 3.6M non-zeros) SuperLU's direct solve takes ~40 s CPU. An inexact
     Gauss-Newton step is enough: the next round re-linearises (the closest points move
     anyway)."""
@@ -60,8 +62,10 @@ def solve_spd(H, b: np.ndarray, rtol: float = 1e-4, maxiter: int = 3000,
     if coarse is None:
         M = spla.LinearOperator(H.shape, matvec=lambda v: v / d, dtype=np.float64)
     else:
-        Z, E = coarse
+        Z, E = coarse, coarse_matrix
         Zt = Z.T.tocsr()
+        if E is None:
+            E = (Zt @ (H @ Z)).toarray()
         # a tiny ridge keeps the factorisation alive for bones that skin only a few vertices
         identity = np.eye(len(E))
         E_inv = sla.cho_solve(sla.cho_factor(E + 1e-12 * np.abs(np.diag(E)).max() * identity), identity)
