@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ghum_dr.register.acap import ACAP, mesh_edges
+from ghum_dr.register.acap import ACAP, detached_vertices, mesh_edges, template_edges, tether_edges
 
 
 @pytest.fixture(scope="module")
@@ -25,6 +25,33 @@ def similarity_state(acap, x0, scale=1.3, seed=0):
 def test_edges_of_quads_and_triangles():
     e = mesh_edges(np.array([[0, 1, 2, 3], [2, 1, 4, -1]]))
     assert {tuple(p) for p in e} == {(0, 1), (1, 2), (2, 3), (0, 3), (1, 4), (2, 4)}
+
+
+def test_tethers_tie_a_detached_component_to_the_main_surface(grid):
+    """A triangle floating over the grid (an eyeball over its socket) is a free rigid body
+    under the polygon edges alone; the tethers make moving it against the grid cost ACAP
+    energy, while a similarity of everything still costs none."""
+    x0, _ = grid
+    quads = np.array([[r * 5 + c, r * 5 + c + 1, (r + 1) * 5 + c + 1, (r + 1) * 5 + c]
+                      for r in range(3) for c in range(4)])
+    floating = np.array([[0.15, 0.1, 0.08], [0.25, 0.1, 0.08], [0.2, 0.2, 0.08]])
+    x = np.concatenate([x0, floating])
+    faces = np.concatenate([np.concatenate([quads[:, :3], quads[:, [0, 2, 3]]]), [[20, 21, 22]]])
+    polygons = np.concatenate([quads, [[20, 21, 22, -1]]])
+    assert np.flatnonzero(detached_vertices(faces, len(x))).tolist() == [20, 21, 22]
+    tethers = tether_edges(x, faces, k=2)
+    assert len(tethers) == 6 and (tethers[:, 1] >= 20).all() and (tethers[:, 0] < 20).all()
+    nearest = np.argsort(np.linalg.norm(x0 - floating[0], axis=1))[:2]
+    assert set(tethers[tethers[:, 1] == 20, 0]) == set(nearest)
+    assert tether_edges(x0, np.concatenate([quads[:, :3], quads[:, [0, 2, 3]]])).shape == (0, 2)
+
+    slid = x.copy()
+    slid[20:] += [0.01, 0.0, 0.0]                     # the component slides, its maps stay identity
+    state = np.concatenate([np.tile(np.eye(3), (len(x), 1, 1)).ravel(), slid.ravel()])
+    assert ACAP(x, mesh_edges(polygons)).energy(state) < 1e-20
+    tethered = ACAP(x, template_edges(x, faces, polygons))
+    assert tethered.energy(state) > 1e-5
+    assert tethered.energy(similarity_state(tethered, x, 1.2)) < 1e-20
 
 
 def test_zero_for_rigid_and_conformal(grid):

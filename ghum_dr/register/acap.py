@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
@@ -31,6 +33,38 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
     pairs = np.concatenate(pairs)
     pairs = pairs[(pairs >= 0).all(1) & (pairs[:, 0] != pairs[:, 1])]
     return np.unique(np.sort(pairs, axis=1), axis=0)
+
+
+def detached_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V,) bool: the vertices off the mesh's largest connected component (the templates'
+    eyeballs)."""
+    faces = np.asarray(faces)
+    graph = sp.coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, 1).ravel())),
+                          shape=(n_vertices, n_vertices))
+    _, component = connected_components(graph, directed=False)
+    return component != np.bincount(component).argmax()
+
+
+def tether_edges(template: np.ndarray, faces: np.ndarray, k: int = 3) -> np.ndarray:
+    """(E, 2) edges (i < j) joining each vertex off the main surface (an eyeball, see
+    :func:`detached_vertices`) to its ``k`` nearest main-surface vertices in ``template``
+    (V, 3). With them the ACAP energy carries the head's deformation into the eyeballs:
+    over mesh edges alone an eyeball is a free rigid body, and a sphere slides along its
+    own surface at no ICP cost (4-6 mm eyeball drift in world registrations, session 14)."""
+    template = np.asarray(template, np.float64)
+    detached = detached_vertices(faces, len(template))
+    if not detached.any():
+        return np.zeros((0, 2), np.int64)
+    main = np.flatnonzero(~detached)
+    _, nearest = cKDTree(template[main]).query(template[detached], k=k)
+    pairs = np.stack([np.repeat(np.flatnonzero(detached), k), main[np.asarray(nearest).reshape(-1)]], 1)
+    return np.unique(np.sort(pairs, axis=1), axis=0)
+
+
+def template_edges(template: np.ndarray, faces: np.ndarray, quads: np.ndarray) -> np.ndarray:
+    """(E, 2) the ACAP graph of a template: its polygon edges (``quads``) and the tethers
+    of its detached components (:func:`tether_edges`; ``faces`` the triangles)."""
+    return np.unique(np.concatenate([mesh_edges(quads), tether_edges(template, faces)]), axis=0)
 
 
 class ACAP:

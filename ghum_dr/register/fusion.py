@@ -42,7 +42,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from ghum_dr.register.acap import ACAP, mesh_edges
+from ghum_dr.register.acap import ACAP, mesh_edges, template_edges
 from ghum_dr.register.register import (Landmarks, RegisterConfig, Registration, _icp_scale, _lm_pose, _Problem,
                                        register_scan)
 from ghum_dr.register.rest_skeleton import AugmentedLagrangian, RestSkeleton
@@ -290,7 +290,8 @@ def fuse_rest_shape(scans: list, model, config: FusionConfig | None = None,
     timings["align_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    acap = ACAP(reference, mesh_edges(model.quads), weights=_acap_weights(reference, model, config.register))
+    acap = ACAP(reference, template_edges(reference, model.faces, model.quads),
+                weights=_acap_weights(reference, model, config.register))
     z = np.concatenate([body_registration.affine.reshape(-1), (rest).ravel()])
     coarse_basis = bone_affine_basis(problems[0].art.skin_joints, problems[0].art.skin_weights, reference)
     constraints = AugmentedLagrangian(skeleton.constraint_matrix, skeleton.constraint_target, config.penalty)

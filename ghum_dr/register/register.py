@@ -42,10 +42,9 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from ghum_dr.register.acap import ACAP, mesh_edges
+from ghum_dr.register.acap import ACAP, detached_vertices, mesh_edges, template_edges
 from ghum_dr.register.articulation import Articulation, Posed
 from ghum_dr.register.closest import MeshIndex, vertex_normals
 from ghum_dr.register.scan import Scan, prepare_scan
@@ -564,21 +563,11 @@ def _centre_regressor(art: Articulation, held: np.ndarray | None = None) -> sp.c
 
 def detached_joints(art: Articulation, faces: np.ndarray) -> np.ndarray:
     """(J,) bool: the joints regressed from mesh components apart from the main surface (the
-    eyeballs: eye and eyelid joints). The exact ACAP step holds their centres: no ACAP edge
-    ties an eyeball to the head, so a coupled eyelid centre would make its eyeball a free
-    handle on the eyelid skin (session 13's partial-scan test: eyeballs 63 mm off that way,
-    13 mm held)."""
+    eyeballs: eye and eyelid joints). The exact ACAP step holds their centres: a coupled
+    eyelid centre makes its eyeball a handle on the eyelid skin (session 13's partial-scan
+    test, before the eyeballs had ACAP tethers: eyeballs 63 mm off that way, 13 mm held)."""
     detached = detached_vertices(faces, art.skin_weights.shape[0]).astype(float)
     return (abs(sp.csr_matrix(art.regressor)) @ detached) > 0
-
-
-def detached_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """(V,) bool: the vertices off the mesh's largest connected component (the templates'
-    eyeballs)."""
-    graph = sp.coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, 1).ravel())),
-                          shape=(n_vertices, n_vertices))
-    _, component = connected_components(graph, directed=False)
-    return component != np.bincount(component).argmax()
 
 
 def _with_centre_terms(H, g, Jd, Jt, G, w, r, P, Z=None):
@@ -721,10 +710,9 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
     # Stage 3: free-form ACAP rounds alternated with pose updates
     t0 = time.perf_counter()
     prob.landmark_scale = config.landmark_weight * config.landmark_late
-    edges = mesh_edges(model.quads)
-    ell2 = _edge_length(x0, edges) ** 2
+    ell2 = _edge_length(x0, mesh_edges(model.quads)) ** 2
     w4, w5, w6 = config.acap_weights
-    acap = ACAP(x0, edges, weights=(w4 * ell2, w5, w6 * ell2))
+    acap = ACAP(x0, template_edges(x0, prob.faces, model.quads), weights=(w4 * ell2, w5, w6 * ell2))
     z = ACAP.identity(x0)
     A, rest = acap.split(z)
     anchor = None
