@@ -102,6 +102,19 @@ def cached(path: Path, make):
     return value, {"wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - c0, 1)}
 
 
+def variant_tag(args) -> str:
+    """The cache and result key suffix of a non-default FusionConfig.acap_stiffness
+    ('_stiffness<s1>-<s2>-...') and acap_reference ('_reference<name>'); '' for the defaults."""
+    from ghum_dr.register.fusion import FusionConfig
+
+    tag = ""
+    if tuple(args.acap_stiffness) != FusionConfig().acap_stiffness:
+        tag += "_stiffness" + "-".join(f"{v:g}" for v in args.acap_stiffness)
+    if args.acap_reference != FusionConfig().acap_reference:
+        tag += f"_reference{args.acap_reference}"
+    return tag
+
+
 def run_subject(world, subject, model, args) -> dict:
     from ghum_dr.register import register_scan
     from ghum_dr.register.fusion import (FusionConfig, SubjectScan, _world_scan, fuse_rest_shape, register_neutral,
@@ -125,7 +138,8 @@ def run_subject(world, subject, model, args) -> dict:
         closeups = [(f"s{subject:03d}_{k}_neutral_rescan", k, neutral_closeup(world, body, k))
                     for k in ("head", "hand_l", "hand_r")]
     posed = [i for i in items if i.kind == "body" and i.pose_kind != "neutral"][:args.posed]
-    config = FusionConfig(rest_prior=args.rest_prior, neutral_pose_prior=args.neutral_pose_prior)
+    config = FusionConfig(rest_prior=args.rest_prior, neutral_pose_prior=args.neutral_pose_prior,
+                          acap_stiffness=tuple(args.acap_stiffness), acap_reference=args.acap_reference)
     out = {"subject": subject, "body": body.id, "closeups": [c[0] for c in closeups],
            "closeup_points": [len(c[2].points) for c in closeups], "timings": {}}
 
@@ -139,7 +153,7 @@ def run_subject(world, subject, model, args) -> dict:
                                 model.family, [], {})
     scans = [SubjectScan(_world_scan(body), "body", landmarks(body), body.id)]
     scans += [SubjectScan(scan, kind, None, name) for name, kind, scan in closeups]
-    rest, t = cached(cache / f"rest_shape_{args.closeups}_{tag}.npz",
+    rest, t = cached(cache / f"rest_shape_{args.closeups}_{tag}{variant_tag(args)}.npz",
                      lambda: fuse_rest_shape(scans, model, config, body_registration=body_reg))
     out["timings"]["fusion"] = t
     out["fusion_report"] = rest.report
@@ -155,7 +169,7 @@ def run_subject(world, subject, model, args) -> dict:
         truth_v = truth_of(model, item.load_truth(), rest=False)
         plain, t1 = cached(cache / f"{item.id}_plain.npz",
                            lambda: register_scan(_world_scan(item), model, landmarks=landmarks(item)))
-        prior, t2 = cached(cache / f"{item.id}_rest_prior{args.rest_prior:g}_{args.closeups}_{tag}.npz",
+        prior, t2 = cached(cache / f"{item.id}_rest_prior{args.rest_prior:g}_{args.closeups}_{tag}{variant_tag(args)}.npz",
                            lambda: register_posed(_world_scan(item), model, rest, landmarks=landmarks(item), config=config))
         v = lambda r: r["vertices"] if isinstance(r, dict) else r.vertices  # noqa: E731
         out["posed_vertex_mm"][item.id] = {"without_prior": region_errors(model, v(plain), truth_v, False),
@@ -182,6 +196,10 @@ def main(argv=None) -> int:
     p.add_argument("--posed", type=int, default=2, help="posed bodies per subject")
     p.add_argument("--rest-prior", type=float, default=None, help="default: FusionConfig().rest_prior")
     p.add_argument("--neutral-pose-prior", type=float, default=None, help="default: FusionConfig().neutral_pose_prior")
+    p.add_argument("--acap-stiffness", type=float, nargs="+", default=None,
+                   help="FusionConfig.acap_stiffness, one per round (default: FusionConfig's)")
+    p.add_argument("--acap-reference", default=None, choices=("body", "shape_space"),
+                   help="FusionConfig.acap_reference (default: FusionConfig's)")
     p.add_argument("--cache", type=Path, default=Path("out/bench_fusion"))
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = p.parse_args(argv)
@@ -189,6 +207,10 @@ def main(argv=None) -> int:
         args.rest_prior = FusionConfig().rest_prior
     if args.neutral_pose_prior is None:
         args.neutral_pose_prior = FusionConfig().neutral_pose_prior
+    if args.acap_reference is None:
+        args.acap_reference = FusionConfig().acap_reference
+    if args.acap_stiffness is None:
+        args.acap_stiffness = list(FusionConfig().acap_stiffness)
     model = ghum_dr.load(f"{ghum_dr.model_drjit.model_family(args.model)}-artist")  # fusion deforms the artist template
     world = World.open(args.world)
     path = args.out / "register_fusion.json"
@@ -197,7 +219,8 @@ def main(argv=None) -> int:
                    "command": "benchmarks/bench_register_fusion.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])})
     # session 6: calibrated landmarks and 3 stage-2 starts (results of older solvers keep their keys)
     key = (f"{model.family}_{args.closeups}_closeups_rest_prior{args.rest_prior:g}"
-           f"_neutral_pose_prior{args.neutral_pose_prior:g}_calibrated_starts{RegisterConfig().param_starts}")
+           f"_neutral_pose_prior{args.neutral_pose_prior:g}_calibrated_starts{RegisterConfig().param_starts}"
+           f"{variant_tag(args)}")
     entries = result.setdefault(key, {})
     for subject in args.subjects:
         entries[f"s{subject:03d}"] = run_subject(world, subject, model, args)

@@ -21,6 +21,7 @@ Solver (block coordinate descent, as in the paper's registration): the body scan
 registered alone (:func:`ghum_dr.register.register_scan`; its rest shape starts X-bar);
 each close-up is aligned from the body's pose (translation ICP, then root + translation,
 then all angles, X-bar fixed); then ``rounds`` times: Gauss-Newton steps on z = [A, X-bar]
+(the ACAP energy measured from the body's registered rest shape, ``FusionConfig.acap_reference``)
 with all scans' data rows in one sparse system (posing is affine in X-bar at fixed bone
 transforms) plus the augmented-Lagrangian terms, multipliers updated after each step; then
 an LM pose update per scan. Deviation from eq. 7 as written: the Gauss-Newton step holds
@@ -72,6 +73,11 @@ class FusionConfig:
                                          # rounds (1e-5, with their tangent lock); fusing at 1e-4 gave GHUML
                                          # s000 a better rest body but a worse head and worse posed
                                          # registrations (docs/registration.md, session 12)
+    acap_reference: str = "body"         # what the ACAP energy measures X-bar against: "body", the neutral
+                                         # body's registered rest shape (the close-ups add to it), or
+                                         # "shape_space", its stage-2 shape-space fit (the paper's template
+                                         # prior; at these stiffnesses it pulls the registered detail back
+                                         # out: GHUM s000 rest body 2.62 -> 3.14 mm, "body" 2.66; session 15)
     bone_weight: float = 1e-3            # w_o of eq. 8
     closeup_pose_prior: float = 1e-6     # p_d on a close-up's non-root angles, per rad^2
     neutral_pose_prior: float = 1e-3     # the same on the neutral body scan (its registration and
@@ -256,6 +262,8 @@ def fuse_rest_shape(scans: list, model, config: FusionConfig | None = None,
     :class:`RestShape` whose rest joints satisfy the root and symmetry constraints.
     """
     config = config or FusionConfig()
+    if config.acap_reference not in ("body", "shape_space"):
+        raise FusionError(f"FusionConfig.acap_reference {config.acap_reference!r}: expected 'body' or 'shape_space'.")
     start = time.perf_counter()
     scans = _checked(scans)
     body = next(s for s in scans if s.kind == "body")
@@ -264,11 +272,15 @@ def fuse_rest_shape(scans: list, model, config: FusionConfig | None = None,
     timings = {"body_registration_s": body_registration.report.get("timings", {}).get("total_s")}
     t0 = time.perf_counter()
     skeleton = RestSkeleton.of(model)
-    basis = np.asarray(model.arrays["shape_basis"], np.float64).reshape(model.n_shape, -1, 3)
-    reference = np.asarray(model.rest_vertices, np.float64) + np.tensordot(body_registration.beta_b, basis, axes=1)
     # gauge: move X-bar so its root joint sits at the template root, the poses follow exactly
     shift = skeleton.template_joints[0] - skeleton.joints(body_registration.rest_vertices)[0]
     rest = body_registration.rest_vertices + shift
+    if config.acap_reference == "body":
+        reference, affine = rest.copy(), np.tile(np.eye(3), (model.n_vertices, 1, 1))
+    else:
+        basis = np.asarray(model.arrays["shape_basis"], np.float64).reshape(model.n_shape, -1, 3)
+        reference = np.asarray(model.rest_vertices, np.float64) + np.tensordot(body_registration.beta_b, basis, axes=1)
+        affine = body_registration.affine
     problems, poses = [], []
     for s in scans:
         cfg = dataclasses.replace(config.register, pose_prior=config.neutral_pose_prior if s.kind == "body"
@@ -292,7 +304,7 @@ def fuse_rest_shape(scans: list, model, config: FusionConfig | None = None,
     t0 = time.perf_counter()
     acap = ACAP(reference, template_edges(reference, model.faces, model.quads),
                 weights=_acap_weights(reference, model, config.register))
-    z = np.concatenate([body_registration.affine.reshape(-1), (rest).ravel()])
+    z = np.concatenate([affine.reshape(-1), rest.ravel()])
     coarse_basis = bone_affine_basis(problems[0].art.skin_joints, problems[0].art.skin_weights, reference)
     constraints = AugmentedLagrangian(skeleton.constraint_matrix, skeleton.constraint_target, config.penalty)
     history = [{"stage": "start", **skeleton.violation(rest)}]
