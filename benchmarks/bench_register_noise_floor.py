@@ -56,29 +56,28 @@ def main(argv=None) -> int:
 
     model = ghum_dr.load(f"{ghum_dr.model_drjit.model_family(args.model)}-artist")
     noisy, clean = body_item(World.open(args.noisy), args.item), body_item(World.open(args.clean), args.item)
-    truth = noisy.load_truth()
-    truth_vertices = truth.ghum_vertices if model.family == "ghum" else truth.ghuml_vertices
-    if not np.allclose(truth_vertices, clean.load_truth().ghum_vertices if model.family == "ghum"
-                       else clean.load_truth().ghuml_vertices):
+    def truth_vertices(item):
+        truth = item.load_truth()
+        return truth, truth.ghum_vertices if model.family == "ghum" else truth.ghuml_vertices
+
+    truth, true_vertices = truth_vertices(noisy)
+    if not np.allclose(true_vertices, truth_vertices(clean)[1]):
         raise SystemExit(f"{args.clean} is not a noise-free twin of {args.noisy}: the item's surfaces differ")
-    scans = {}
-    for name, item in (("noisy", noisy), ("clean", clean)):
-        s = item.load_scan()
-        scans[name], _ = prepare_scan(Scan(s.points, s.normals, s.colors, s.faces), kind="body", units="m")
+    raw = {"noisy": noisy.load_scan(), "clean": clean.load_scan()}
+    scans = {name: prepare_scan(Scan(s.points, s.normals, s.colors, s.faces), kind="body", units="m")[0]
+             for name, s in raw.items()}
     cache = args.landmark_cache / noisy.id if args.landmark_cache else None
     found, _, message = get_landmarks(scans["noisy"], "body", 6, cache)
     landmarks = found.for_model(model) if found is not None else None
-    out = {"noise_level_mm": noise_level_mm(noisy.load_scan().points, truth), "landmarks": message}
-    registrations = {}
-    for name, scan in scans.items():
-        registrations[name] = register_scan(scan, model, kind="body", landmarks=landmarks).vertices
-        out[f"{name}_vertex_mm"] = registration_metrics(model, registrations[name], scan.points,
-                                                        truth_vertices)["all"]["vertex_mm"]
+    out = {"noise_level_mm": noise_level_mm(raw["noisy"].points, truth), "landmarks": message}
+    registrations = {name: register_scan(scan, model, kind="body", landmarks=landmarks).vertices
+                     for name, scan in scans.items()}
     for reg_name, vertices in registrations.items():
         for scan_name, scan in scans.items():
-            m = registration_metrics(model, vertices, scan.points)
+            m = registration_metrics(model, vertices, scan.points, true_vertices)
             out[f"{reg_name}_registration_on_{scan_name}_scan"] = {r: m[r]["icp_mm"]
                                                                     for r in ("all", "body", "head", "hands")}
+        out[f"{reg_name}_vertex_mm"] = m["all"]["vertex_mm"]
     path = args.out / "register_noise_floor.json"
     result = json.loads(path.read_text()) if path.is_file() else {}
     result[f"{model.family}/{noisy.id}"] = out
