@@ -5,7 +5,7 @@ resumes from the JSON it writes, so long runs are split into calls under 10 minu
 
     python benchmarks/bench_register.py --world /tmp/team/world_clean --models ghuml \\
         --tag clean_ghuml --landmark-cache /tmp/lm_clean --limit 3
-    python benchmarks/bench_register.py --real-only --models ghuml --tag real_ghuml
+    python benchmarks/bench_register.py --real --models ghuml --tag real_ghuml    # no --world: real scans only
 
 Per scan: wall and CPU seconds of ``register_scan`` (``time.process_time``: the machine is
 shared, so CPU time is the comparable number; stage timings inside), landmark capture
@@ -16,8 +16,8 @@ per-region metrics of :func:`ghum_dr.register.registration_metrics` (ICP, Chamfe
 error for world items, against the world's ground truth), and for world items the
 triangulated landmarks against the ground-truth keypoints (mm: body joints, face, hands)
 and the scan's noise level in ICP units (:func:`noise_level_mm`).
-Real scans from ``../shared/data/scans`` (``--real``): the DancingGirl statue (body, PLY
-without colour: grey renders, ICP only) and the Lee Perry-Smith head (OBJ + colour map,
+Real scans from ``../shared/data/scans`` (``--real``): the DancingGirl and Maria statues
+(bodies in drapery, PLY without colour: grey renders, no ground truth) and the Lee Perry-Smith head (OBJ + colour map,
 units detected). Writes ``OUT/register_<tag>.json``. Steady state is not separated: each
 registration runs for tens of seconds, and first-call numpy/scipy costs are negligible.
 """
@@ -39,6 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data" / "scans"
 REAL = {"dancinggirl": ("dancinggirl_thorvaldsen_statue/DancingGirl.ply", "body"),
+        "maria": ("maria_thorvaldsen_statue/Maria.ply", "body"),
         "lee_perry_smith_head": ("lee_perry_smith_head_scan/LeePerrySmith.obj", "head")}
 LANDMARK_GROUPS = {"body_joints": ("mediapipe_pose",), "face": ("mediapipe_face",),
                    "hands": ("mediapipe_hand_l", "mediapipe_hand_r")}
@@ -138,6 +139,7 @@ def run_one(scan, model, kind, truth=None, views=6, cache=None, units="auto", co
     out["register_cpu_seconds"] = round(time.process_time() - c0, 1)
     out["warnings"] = [str(w.message) for w in caught]
     out["init"] = reg.report["init"]
+    out["uncovered_fraction"] = reg.report["uncovered_fraction"]
     out["stage_seconds"] = {k: round(v, 1) for k, v in reg.report["timings"].items()}
     truth_vertices = None
     if truth is not None:

@@ -1,13 +1,14 @@
 """Scan registration: articulation Jacobians, closest points, scan validation, metrics, recovery."""
 import json
+import warnings
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 import trimesh
 
-from ghum_dr.register import (RegisterConfig, Scan, ScanError, load_scan, prepare_scan, register_scan,
-                              registration_metrics, save_registration)
+from ghum_dr.register import (RegisterConfig, RegistrationWarning, Scan, ScanError, load_scan, prepare_scan,
+                              register_scan, registration_metrics, save_registration)
 from ghum_dr.register.articulation import Articulation
 from ghum_dr.register.cli import NotAPersonError, check_person, load_landmarks
 from ghum_dr.register.closest import MeshIndex
@@ -170,6 +171,25 @@ def test_load_scan_errors(tmp_path):
         prepare_scan(load_scan(tmp_path / "corrupt.ply"))
 
 
+def test_load_scan_colours_of_point_clouds_and_meshes(tmp_path, rng):
+    """A point cloud without colours loads with ``colors`` None (trimesh gives it an empty
+    colour array); coloured clouds and vertex- or face-coloured meshes keep theirs."""
+    points = rng.uniform(0, 1, (50, 3))
+    trimesh.PointCloud(points).export(tmp_path / "plain.ply")
+    plain = load_scan(tmp_path / "plain.ply")
+    assert plain.colors is None and plain.faces is None
+    np.testing.assert_allclose(plain.points, points, atol=1e-6)
+    rgba = np.tile([255, 0, 0, 255], (50, 1))
+    trimesh.PointCloud(points, colors=rgba).export(tmp_path / "red.ply")
+    np.testing.assert_allclose(load_scan(tmp_path / "red.ply").colors, np.tile([1.0, 0, 0], (50, 1)))
+    box = trimesh.creation.box()
+    box.export(tmp_path / "box.ply")
+    assert load_scan(tmp_path / "box.ply").colors is None
+    box.visual.face_colors = [0, 255, 0, 255]
+    box.export(tmp_path / "green.ply")
+    np.testing.assert_allclose(load_scan(tmp_path / "green.ply").colors, np.tile([0, 1.0, 0], (8, 1)))
+
+
 def test_metrics_zero_for_exact_registration(ghuml_artist):
     _, vertices = posed_truth(ghuml_artist)
     scan = surface_scan(ghuml_artist, vertices, 3000)
@@ -186,6 +206,13 @@ def test_not_a_person_check():
     check_person({"all": {"chamfer_mm": 3.0}, "outlier_fraction": 0.01}, "x")
     with pytest.raises(NotAPersonError, match="does not match"):
         check_person({"all": {"chamfer_mm": 80.0}, "outlier_fraction": 0.5}, "x")
+    # the DancingGirl statue's drapery and pedestal: a person the detector saw, half the scan uncovered
+    statue = {"all": {"chamfer_mm": 10.3}, "outlier_fraction": 0.48}
+    check_person(statue, "x", person_seen=True)
+    with pytest.raises(NotAPersonError, match="48% of scan points"):
+        check_person(statue, "x")
+    with pytest.raises(NotAPersonError):
+        check_person({"all": {"chamfer_mm": 30.0}, "outlier_fraction": 0.0}, "x", person_seen=True)
 
 
 def test_landmarks_json(ghuml_artist, tmp_path):
@@ -214,8 +241,11 @@ def test_registration_recovers_synthetic_scan(ghuml_artist, tmp_path, exact_join
     scan = surface_scan(ghuml_artist, truth, 12000, noise=0.0005)
     config = RegisterConfig(sample_points=5000, param_iterations=10, acap_rounds=3,
                             exact_joint_centres=exact_joint_centres)
-    reg = register_scan(scan, ghuml_artist, config=config)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RegistrationWarning)      # a converged registration covers its scan
+        reg = register_scan(scan, ghuml_artist, config=config)
     m = save_registration(tmp_path / "reg", reg, ghuml_artist, scan.points, truth)
+    assert reg.report["uncovered_fraction"] == m["outlier_fraction"] < config.max_uncovered
     assert m["body"]["vertex_mm"] < 4.0, m
     assert m["all"]["icp_mm"] < 1.0, m
     bumped = bump > 0.5
@@ -226,6 +256,21 @@ def test_registration_recovers_synthetic_scan(ghuml_artist, tmp_path, exact_join
     saved = np.load(tmp_path / "reg" / "registration.npz")
     assert saved["vertices"].shape == (ghuml_artist.n_vertices, 3) and saved["theta"].shape == (121,)
     assert str(saved["model"]) == "ghuml" and saved["rest_vertices"].shape == (ghuml_artist.n_vertices, 3)
+
+
+def test_a_scan_the_registration_leaves_uncovered_is_reported(ghuml_artist):
+    """A scan with a second object beside the body (here 6 % of its points, 1 m to the
+    side): the registration cannot cover it, and says so (RegistrationWarning, with the
+    uncovered fraction in the report) instead of returning the result silently."""
+    _, vertices = posed_truth(ghuml_artist, pose_scale=0.05)
+    body = surface_scan(ghuml_artist, vertices, 6000)
+    box = np.random.default_rng(3).uniform(-0.1, 0.1, (400, 3)) + vertices.mean(0) + [1.0, 0.0, 0.0]
+    normals = np.tile([1.0, 0.0, 0.0], (400, 1))
+    scan = Scan(np.vstack([body.points, box]), np.vstack([body.normals, normals]))
+    config = RegisterConfig(sample_points=3000, param_iterations=4, acap_rounds=1, hand_restart_iterations=0)
+    with pytest.warns(RegistrationWarning, match=r"6\.\d% of the body scan's points .* without landmarks"):
+        reg = register_scan(scan, ghuml_artist, config=config)
+    assert 400 / len(scan.points) <= reg.report["uncovered_fraction"] < 0.08
 
 
 def test_spiral_cameras_and_colourless_scan():

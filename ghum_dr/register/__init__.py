@@ -13,11 +13,11 @@ from ghum_dr.register.fusion import (FusionConfig, RestShape, SubjectScan, fuse_
                                      register_posed, register_subject)
 from ghum_dr.register.metrics import region_masks, registration_metrics
 from ghum_dr.register.output import save_registration
-from ghum_dr.register.register import Landmarks, RegisterConfig, Registration, register_scan
+from ghum_dr.register.register import Landmarks, RegisterConfig, Registration, RegistrationWarning, register_scan
 from ghum_dr.register.scan import Scan, ScanError, load_scan, prepare_scan
 from ghum_dr.register.triangulate import Triangulation, triangulate
 
-__all__ = ["register_scan", "Registration", "RegisterConfig", "Landmarks", "Scan", "ScanError",
+__all__ = ["register_scan", "Registration", "RegistrationWarning", "RegisterConfig", "Landmarks", "Scan", "ScanError",
            "load_scan", "prepare_scan", "ACAP", "mesh_edges", "triangulate", "Triangulation",
            "registration_metrics", "region_masks", "save_registration", "fuse_rest_shape", "register_neutral",
            "register_posed", "register_subject", "FusionConfig", "RestShape", "SubjectScan"]

@@ -93,9 +93,16 @@ class NotAPersonError(ValueError):
     """The registered template does not explain the scan."""
 
 
-def check_person(metrics: dict, what: str) -> None:
+def check_person(metrics: dict, what: str, person_seen: bool = False) -> None:
+    """Refuse a registration that does not explain its scan: a Chamfer distance over
+    ``NOT_A_PERSON_CHAMFER_MM``, or, unless a detector saw a person in the landmark renders
+    (``person_seen``), over ``NOT_A_PERSON_OUTLIERS`` of the scan's points more than 5 cm
+    from it. A person in drapery or on a pedestal leaves more than that uncovered (the
+    DancingGirl statue: 48 %, Chamfer 10 mm), and so can a box (64 %, a slab of a body's
+    size 27 %): without a detector's word the fraction is all there is to go on."""
     chamfer, outliers = metrics["all"]["chamfer_mm"], metrics["outlier_fraction"]
-    if chamfer is None or chamfer > NOT_A_PERSON_CHAMFER_MM or outliers > NOT_A_PERSON_OUTLIERS:
+    too_far = outliers > NOT_A_PERSON_OUTLIERS and not person_seen
+    if chamfer is None or chamfer > NOT_A_PERSON_CHAMFER_MM or too_far:
         raise NotAPersonError(
             f"{what}: the registered body does not match the scan (Chamfer {chamfer} mm, "
             f"{100 * outliers:.0f}% of scan points > 5 cm from it). Is it a person (of kind "
@@ -124,9 +131,10 @@ def load_landmarks(path, model):
     return out
 
 
-def detect_landmarks(scan, args, model, out_dir, kind, scan_path=None):
+def detect_landmarks(scan, args, model, out_dir, kind, scan_path=None, refuse_without_person=False):
     """Landmark capture for a coloured scan of ``kind``: writes landmarks.json/.png; returns
-    Landmarks, or None (with the reason printed) when they cannot be detected. A
+    Landmarks, or None (with the reason printed) when they cannot be detected, or with
+    ``refuse_without_person`` raises :class:`NotAPersonError` then. A
     ``landmarks.json`` already in ``out_dir`` and newer than ``scan_path`` is reused (the
     renders + detection are most of a registration's time; re-registering keeps them)."""
     from ghum_dr.register.landmarks import NoLandmarksError, ScanLandmarks, capture_landmarks, landmark_picture
@@ -149,6 +157,8 @@ def detect_landmarks(scan, args, model, out_dir, kind, scan_path=None):
     try:
         found, extras = capture_landmarks(scan, views_per_radius=args.views, keep_images=True, kind=kind)
     except NoLandmarksError as exc:
+        if refuse_without_person:
+            raise NotAPersonError(f"{scan_path}: {exc} To register it by ICP alone, pass --no-detect.") from exc
         print(f"  landmarks: {exc} Registering with ICP only.", file=sys.stderr)
         return None
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -164,12 +174,16 @@ def _register_file(path, args, model, landmarks):
     start = time.perf_counter()
     scan = load_scan(path)
     clean, scan_report = prepare_scan(scan, kind=args.kind, units=args.units)
+    person_seen = landmarks is not None
     if landmarks is None:
-        landmarks = detect_landmarks(clean, args, model, args.out / Path(path).stem, args.kind, path)
+        # a body is the one kind MediaPipe reliably finds (it misses most hand close-ups)
+        landmarks = detect_landmarks(clean, args, model, args.out / Path(path).stem, args.kind, path,
+                                     refuse_without_person=args.kind == "body")
+        person_seen = landmarks is not None
     reg = register_scan(clean, model, kind=args.kind, landmarks=landmarks)
     metrics = save_registration(args.out / Path(path).stem, reg, model, clean.points,
                                 extra={"scan": str(path), "unit_scale": scan_report["unit_scale"]})
-    check_person(metrics, str(path))
+    check_person(metrics, str(path), person_seen)
     if not args.quiet:
         print(f"{path}: ICP {metrics['all']['icp_mm']:.2f} mm, Chamfer {metrics['all']['chamfer_mm']:.2f} mm, "
               f"{time.perf_counter() - start:.0f} s -> {args.out / Path(path).stem}")
@@ -210,6 +224,7 @@ def _run_world(args, model) -> int:
                                       "split": item.split, "seconds": round(time.perf_counter() - start, 1),
                                       "region": region, "icp_mm": metrics[region]["icp_mm"],
                                       "vertex_mm": metrics[region].get("vertex_mm"),
+                                      "uncovered_fraction": reg.report["uncovered_fraction"],
                                       "n_landmarks": 0 if landmarks is None else len(landmarks)}
         path, tmp = atomic_path(manifest_path)
         tmp.write_text(json.dumps(manifest, indent=1))

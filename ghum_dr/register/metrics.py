@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 from ghum_dr.register.closest import MeshIndex
 
 REGION_NAMES = ("all", "body", "head", "hands", "hand_l", "hand_r")
+OUTLIER_DISTANCE = 0.05   # m: scan points farther than this from the registered mesh are outliers
 
 
 def region_masks(model) -> dict[str, np.ndarray]:
@@ -32,7 +33,7 @@ def region_masks(model) -> dict[str, np.ndarray]:
 
 
 def registration_metrics(model, vertices: np.ndarray, scan_points: np.ndarray, truth_vertices=None,
-                         max_distance: float = 0.05) -> dict:
+                         max_distance: float = OUTLIER_DISTANCE) -> dict:
     """Per-region metrics dict (mm) of a registered mesh ``vertices`` (V, 3) against a scan.
 
     ``max_distance`` (m): scan points farther than this from the mesh are outliers (not
@@ -46,7 +47,7 @@ def registration_metrics(model, vertices: np.ndarray, scan_points: np.ndarray, t
     inlier = hits.distance < max_distance
     back = cKDTree(scan_points).query(vertices)[0]
     masks = region_masks(model)
-    out = {"n_scan_points": int(len(scan_points)), "outlier_fraction": float(1 - inlier.mean())}
+    out = {"n_scan_points": int(len(scan_points)), "outlier_fraction": float(np.mean(~inlier))}
     per_vertex_truth = None
     if truth_vertices is not None:
         per_vertex_truth = np.linalg.norm(vertices - np.asarray(truth_vertices, np.float64), axis=1)

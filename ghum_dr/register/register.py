@@ -47,6 +47,7 @@ from scipy.spatial import cKDTree
 from ghum_dr.register.acap import ACAP, detached_vertices, mesh_edges, template_edges
 from ghum_dr.register.articulation import Articulation, Posed
 from ghum_dr.register.closest import MeshIndex, vertex_normals
+from ghum_dr.register.metrics import OUTLIER_DISTANCE
 from ghum_dr.register.scan import Scan, prepare_scan
 from ghum_dr.register.solver import bone_affine_basis, solve_spd
 
@@ -163,7 +164,14 @@ class RegisterConfig:
                                       # Noise-free GHUML s000_01 with the 1e-5 stiffness: body vertex error
                                       # 5.16 -> 4.76 mm, ICP 0.793 -> 0.766 mm (docs/registration.md, session 11)
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
+    max_uncovered: float = 0.02       # warn (RegistrationWarning) when more of the scan's points than this lie
+                                      # > OUTLIER_DISTANCE from the result: 115 world body registrations left
+                                      # <= 0.9 % there, two landmark-free posed ones that failed 5.5 / 16 %
     seed: int = 0
+
+
+class RegistrationWarning(UserWarning):
+    """The result leaves part of the scan unexplained: probably a failed registration."""
 
 
 @dataclasses.dataclass
@@ -740,11 +748,30 @@ def register_scan(scan: Scan, model, kind: str = "body", landmarks: Landmarks | 
                                          history, "acap_pose")
     timings["acap_s"] = time.perf_counter() - t0
     posed = prob.art.pose(rest, theta, translation)
+    uncovered = _check_coverage(prob, posed, init_kind)
     timings["total_s"] = time.perf_counter() - start
     return Registration(posed.vertices, rest.copy(), theta, translation, beta, A.copy(), model.family, history,
                         {"timings": timings, "scan": scan_report, "kind": kind,
                          "n_landmarks": len(prob.landmarks), "n_landmarks_dropped": n_dropped,
-                         "init": init_kind})
+                         "init": init_kind, "uncovered_fraction": uncovered})
+
+
+def _check_coverage(prob: _Problem, posed: Posed, init_kind: str) -> float:
+    """Fraction of the scan's points farther than ``OUTLIER_DISTANCE`` from the registered
+    mesh (the metrics' ``outlier_fraction``); warns with a :class:`RegistrationWarning`
+    above ``config.max_uncovered``. A registration that converged covers its scan; one
+    that did not leaves a limb, or the whole body turned, off it."""
+    uncovered = float(np.mean(prob.index.query(prob.scan.points, posed.vertices).distance >= OUTLIER_DISTANCE))
+    if uncovered > prob.config.max_uncovered:
+        advice = ("It was started without landmarks: supply them (capture_landmarks, which also renders a scan "
+                  "without colour in grey) or an init pose." if init_kind.startswith(("yaw", "principal"))
+                  else "Check the landmarks, or crop what is not the body out of the scan.")
+        warnings.warn(f"register_scan: {100 * uncovered:.1f}% of the {prob.kind} scan's points lie more than "
+                      f"{100 * OUTLIER_DISTANCE:.0f} cm from the registered template (a converged registration "
+                      f"of a scan of a person alone leaves at most {100 * prob.config.max_uncovered:.0f}%): it "
+                      f"has probably failed, or the scan holds more than the person (drapery, a pedestal, other "
+                      f"objects). {advice}", RegistrationWarning, stacklevel=3)
+    return uncovered
 
 
 def _initial_alignment(prob: _Problem, rest_fn, beta, history):

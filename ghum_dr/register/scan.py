@@ -67,14 +67,24 @@ def load_scan(path) -> Scan:
         texture = np.asarray(visual.material.image.convert("RGB"), np.float64) / 255.0
         uvs = np.asarray(visual.uv, np.float64)
         colors = sample_texture(texture, uvs)
-    elif visual is not None and visual.kind in ("vertex", "face"):
-        colors = np.asarray(visual.vertex_colors, np.float64)[:, :3] / 255.0
-    elif hasattr(geom, "colors") and len(getattr(geom, "colors", [])):
-        colors = np.asarray(geom.colors, np.float64)[:, :3] / 255.0
+    else:
+        colors = _point_colours(geom, len(points))
     normals = None
     if faces is None and "ply" in path.suffix.lower():
         normals = _ply_normals(path, len(points))
     return Scan(points, normals, colors, faces, texture, uvs)
+
+
+def _point_colours(geom, n: int) -> np.ndarray | None:
+    """(n, 3) colours in [0, 1] of a mesh's vertices or a point cloud's points, or None when
+    the file has none (trimesh gives a colourless point cloud an empty colour array)."""
+    visual = getattr(geom, "visual", None)
+    for rgba in (visual.vertex_colors if getattr(visual, "kind", None) in ("vertex", "face") else None,
+                 getattr(geom, "colors", None)):
+        rgba = np.asarray(rgba if rgba is not None else [], np.float64)
+        if rgba.ndim == 2 and len(rgba) == n and rgba.shape[1] >= 3:
+            return rgba[:, :3] / 255.0
+    return None
 
 
 def sample_texture(texture: np.ndarray, uvs: np.ndarray) -> np.ndarray:
