@@ -16,7 +16,11 @@ registers its other scans with the pull towards it (:mod:`ghum_dr.register.fusio
 
 Scans get landmarks detected on Mitsuba renders (MediaPipe, :mod:`ghum_dr.register.landmarks`;
 ``--no-detect`` turns it off); scans without colour are rendered uniformly grey (shading
-only); when nothing is detected they are registered by ICP alone, or with supplied landmarks.
+only); when nothing is detected they are registered by ICP alone, or with supplied landmarks,
+except a single body scan: MediaPipe found a person in the renders of every world body and
+statue benchmarked, so a body scan with no person in them is refused (``--no-detect``
+registers it anyway). A registration is refused when it does not explain the scan
+(:func:`check_person`) and warned about when it leaves over 2 % of it uncovered.
 Landmarks JSON (optional, metres): ``{"joints": {"wrist_l": [x, y, z], ...},
 "surface": {"<model landmark name>": [x, y, z], ...}}``.
 """
