@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 from ghum_dr.cli import main
+from ghum_dr.register import RegistrationWarning
 from ghum_dr.world import generate_world
 
 BODY = "s000_00_body_neutral"
@@ -59,6 +60,7 @@ def test_a_scan_that_is_not_a_person_is_refused(tmp_path, capsys):
     assert main(command + ["--views", "2"]) == 1
     assert "found a person in 0 of 6 renders" in capsys.readouterr().err
     assert not (out / "box" / "registration.npz").exists()
-    assert main(command + ["--no-detect"]) == 1
+    with pytest.warns(RegistrationWarning, match=r"6\d\.\d% of the body scan's points"):
+        assert main(command + ["--no-detect"]) == 1
     assert "does not match the scan" in capsys.readouterr().err
     assert (out / "box" / "registration.npz").is_file()      # written before the check: nothing is lost
