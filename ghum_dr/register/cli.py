@@ -178,12 +178,11 @@ def _register_file(path, args, model, landmarks):
     start = time.perf_counter()
     scan = load_scan(path)
     clean, scan_report = prepare_scan(scan, kind=args.kind, units=args.units)
-    person_seen = landmarks is not None
     if landmarks is None:
         # a body is the one kind MediaPipe reliably finds (it misses most hand close-ups)
         landmarks = detect_landmarks(clean, args, model, args.out / Path(path).stem, args.kind, path,
                                      refuse_without_person=args.kind == "body")
-        person_seen = landmarks is not None
+    person_seen = landmarks is not None      # detected, or supplied by the user
     reg = register_scan(clean, model, kind=args.kind, landmarks=landmarks)
     metrics = save_registration(args.out / Path(path).stem, reg, model, clean.points,
                                 extra={"scan": str(path), "unit_scale": scan_report["unit_scale"]})

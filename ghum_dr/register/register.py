@@ -165,8 +165,9 @@ class RegisterConfig:
                                       # 5.16 -> 4.76 mm, ICP 0.793 -> 0.766 mm (docs/registration.md, session 11)
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
     max_uncovered: float = 0.02       # warn (RegistrationWarning) when more of the scan's points than this lie
-                                      # > OUTLIER_DISTANCE from the result: 115 world body registrations left
-                                      # <= 0.9 % there, two landmark-free posed ones that failed 5.5 / 16 %
+                                      # > OUTLIER_DISTANCE from the result: the 95 world-body results in
+                                      # benchmarks/results leave <= 0.92 %, two landmark-free posed bodies
+                                      # that failed 5.5 / 16 % (docs/registration.md, session 16)
     seed: int = 0
 
 
