@@ -98,8 +98,6 @@ def get_landmarks(scan, kind, views, cache: Path | None):
         return ScanLandmarks.load(cache / "landmarks.json"), None, "cached"
     if cache is not None and (cache / "none.txt").is_file():
         return None, None, (cache / "none.txt").read_text()
-    if scan.colors is None:      # as the CLI does: grey renders show the shape to MediaPipe
-        scan = dataclasses.replace(scan, colors=np.full((len(scan.points), 3), 0.7))
     t0 = time.perf_counter()
     try:
         found, _ = capture_landmarks(scan, views_per_radius=views, kind=kind)

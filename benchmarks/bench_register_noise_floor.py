@@ -3,12 +3,14 @@ body twice, from its noisy scan and from the noise-free twin of the same surface
 generated with the same seed and ``noise_sigma=0``), and score each registration against
 each scan.
 
-The noise-free registration is the best this topology does on the true surface. Its ICP
-error on the *noisy* scan is the floor a registration of that scan can reach: the noise
-and the mesh's chord error (flat triangles on a curved body) add up point by point, so the
-floor sits above the scan's noise level (:func:`bench_register.noise_level_mm`). When the
-noisy registration scores at or below it, the excess over the noise level is the
-template's resolution, not the solver fitting the noise.
+The noise-free registration is the best this topology does on the true surface with the
+same settings. Its ICP error on the *noisy* scan is the floor a registration of that scan
+reaches: the noise and the mesh's chord error (flat triangles on a curved body) add up
+point by point, so the floor sits above the scan's noise level
+(:func:`bench_register.noise_level_mm`). When the noisy registration scores at or below
+it, the excess over the noise level is the template's resolution, not the solver fitting
+the noise. (Settings that let the vertices slide along the surface lower both, at the
+cost of the correspondences: ``docs/registration.md``, "The two targets not met".)
 
 Usage (from the repository root)::
 

@@ -289,6 +289,32 @@ def test_spiral_cameras_and_colourless_scan():
         scan_mesh(Scan(np.zeros((200, 3))))
 
 
+def test_a_colourless_scan_is_detected_on_grey_renders(ghuml_artist):
+    """capture_landmarks renders a scan without colours grey, says so, and reaches the
+    detector; with the fallback off it refuses the scan before rendering."""
+    from ghum_dr.fit.detect import NoPersonError
+    from ghum_dr.register.landmarks import NoLandmarksError, capture_landmarks
+
+    vertices = ghuml_artist(ghuml_artist.zero_params()).vertices.numpy()[0].astype(np.float64)
+    scan = Scan(vertices, faces=np.asarray(ghuml_artist.faces))
+    seen = []
+
+    def no_person(image, name):
+        seen.append(image)
+        raise NoPersonError(name)
+
+    with pytest.warns(UserWarning, match="no colours; detecting on uniformly grey"):
+        with pytest.raises(NoLandmarksError, match="found a person in 0 of 3 renders"):
+            capture_landmarks(scan, views_per_radius=1, size=48, detector=no_person)
+    assert len(seen) == 3
+    person = np.concatenate([im[im.min(-1) < 255] for im in seen])   # the body on the white background
+    assert len(person) > 100 and np.ptp(person.astype(int), axis=1).max() <= 2    # grey ...
+    assert len(np.unique(person[:, 0])) > 10                                     # ... and shaded
+    with pytest.raises(NoLandmarksError, match="no colours"):
+        capture_landmarks(scan, views_per_radius=1, size=48, detector=no_person, grey_if_uncoloured=False)
+    assert len(seen) == 3
+
+
 def test_registration_refuses_a_model_with_learned_layers(ghum_trained):
     with pytest.raises(ValueError, match="ghum-artist"):
         register_scan(None, ghum_trained)

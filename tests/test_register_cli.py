@@ -57,7 +57,8 @@ def test_a_scan_that_is_not_a_person_is_refused(tmp_path, capsys):
     trimesh.PointCloud(points + [0.0, 0.85, 0.0]).export(path)
     out = tmp_path / "out"
     command = ["register", str(path), "--model", "ghuml", "--out", str(out)]
-    assert main(command + ["--views", "2"]) == 1
+    with pytest.warns(UserWarning, match="no colours; detecting on uniformly grey"):
+        assert main(command + ["--views", "2"]) == 1
     assert "found a person in 0 of 6 renders" in capsys.readouterr().err
     assert not (out / "box" / "registration.npz").exists()
     with pytest.warns(RegistrationWarning, match=r"6\d\.\d% of the body scan's points"):

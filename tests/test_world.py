@@ -13,6 +13,9 @@ from ghum_dr.world import World, WorldConfig, WorldError, generate_world
 from ghum_dr.world import generate, scanner
 from ghum_dr.world.dataset import read_ply, write_ply
 
+# the scanner once cast Mitsuba's uninitialised barycentrics of missed rays (numpy warned)
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
 # coarse scanners keep the tests fast; the code paths are those of the default densities
 FAST = dict(body_spacing=0.012, head_spacing=0.004, hand_spacing=0.003)
 TINY = dict(subjects=1, poses=0, heads=0, hands=1, seed=5, **FAST)

@@ -3,7 +3,7 @@
 MediaPipe's points are not GHUM's joint centres and surface points: on the scan world's
 renders (31 bodies) its shoulders sit 2.4 cm above the shoulder joint centres, its hips
 1 cm inside, 1.8 cm above and 1.3 cm in front of the hip joints, its ears 2.8 cm in front
-of the ear points of ``keypoints.json`` (medians; see ``docs/registration.md``). The bias moves with the body part, so it is measured as an
+of the ear points of ``keypoints.json`` (medians; see ``docs/registration_history.md``, session 6). The bias moves with the body part, so it is measured as an
 offset in rest coordinates carried by one joint (the **anchor**):
 
     triangulated landmark  ~  keypoint(posed body) + R_anchor @ offset

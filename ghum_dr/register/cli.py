@@ -136,8 +136,8 @@ def load_landmarks(path, model):
 
 
 def detect_landmarks(scan, args, model, out_dir, kind, scan_path=None, refuse_without_person=False):
-    """Landmark capture for a coloured scan of ``kind``: writes landmarks.json/.png; returns
-    Landmarks, or None (with the reason printed) when they cannot be detected, or with
+    """Landmark capture for a scan of ``kind`` (grey renders when it has no colours): writes
+    landmarks.json/.png; returns Landmarks, or None (with the reason printed) when they cannot be detected, or with
     ``refuse_without_person`` raises :class:`NotAPersonError` then. A
     ``landmarks.json`` already in ``out_dir`` and newer than ``scan_path`` is reused (the
     renders + detection are most of a registration's time; re-registering keeps them)."""
@@ -149,15 +149,6 @@ def detect_landmarks(scan, args, model, out_dir, kind, scan_path=None, refuse_wi
     if (scan_path is not None and cached.is_file() and Path(scan_path).is_file()
             and cached.stat().st_mtime >= Path(scan_path).stat().st_mtime):
         return ScanLandmarks.load(cached).for_model(model)
-    if scan.colors is None:
-        # shading alone often shows a person to MediaPipe (statues, untextured scans)
-        import dataclasses
-
-        import numpy as np
-
-        print("  landmarks: the scan has no colours; detecting on uniformly grey shaded renders.",
-              file=sys.stderr)
-        scan = dataclasses.replace(scan, colors=np.full((len(scan.points), 3), 0.7))
     try:
         found, extras = capture_landmarks(scan, views_per_radius=args.views, keep_images=True, kind=kind)
     except NoLandmarksError as exc:

@@ -72,7 +72,7 @@ class FusionConfig:
     acap_stiffness: tuple = (0.05, 0.02, 0.01)   # s per round: stiffer than the body registration's last
                                          # rounds (1e-5, with their tangent lock); fusing at 1e-4 gave GHUML
                                          # s000 a better rest body but a worse head and worse posed
-                                         # registrations (docs/registration.md, session 12)
+                                         # registrations (docs/registration_history.md, session 12)
     acap_reference: str = "body"         # what the ACAP energy measures X-bar against: "body", the neutral
                                          # body's registered rest shape (the close-ups add to it), or
                                          # "shape_space", its stage-2 shape-space fit (the paper's template

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from scipy.spatial import cKDTree
 from ghum_dr.register.scan import Scan, ScanError
 from ghum_dr.register.triangulate import triangulate
 
+GREY_ALBEDO = 0.7       # albedo of a scan without colours in the landmark renders
 SETS = ("mediapipe_pose", "mediapipe_hand_l", "mediapipe_hand_r", "mediapipe_face")
 
 
@@ -270,14 +272,21 @@ def _closeup_observations(detections, set_name):
 
 def capture_landmarks(scan: Scan, views_per_radius: int = 12, size: int = 512, inlier_px: float = 10.0,
                       snap_distance: float = 0.02, detector=None, seed: int = 0, keep_images: bool = False,
-                      kind: str = "body"):
+                      kind: str = "body", grey_if_uncoloured: bool = True):
     """Render, detect, triangulate and classify landmarks on ``scan`` (metres, Y up).
 
     kind: "body" (Holistic: body, hands and face sets) or a close-up "head" / "hand_l" /
-    "hand_r" (that part's set only, :func:`detect_closeups`). Returns (ScanLandmarks,
-    extras) with extras {"cameras", "detections", "images" (when ``keep_images``)}. Raises
-    :class:`NoLandmarksError` when the scan has no colours or no render shows a person.
+    "hand_r" (that part's set only, :func:`detect_closeups`). A scan without colours is
+    rendered uniformly grey (``GREY_ALBEDO``) with a warning: shading alone often shows a
+    person to MediaPipe (the statues of ``../shared/data/scans``); ``grey_if_uncoloured=False``
+    refuses it instead. Returns (ScanLandmarks, extras) with extras {"cameras", "detections",
+    "images" (when ``keep_images``)}. Raises :class:`NoLandmarksError` when no render shows a
+    person (or the part), or the scan has no colours and ``grey_if_uncoloured`` is off.
     """
+    if scan.colors is None and grey_if_uncoloured:
+        warnings.warn("capture_landmarks: the scan has no colours; detecting on uniformly grey shaded renders.",
+                      stacklevel=2)
+        scan = dataclasses.replace(scan, colors=np.full((len(scan.points), 3), GREY_ALBEDO))
     centre = 0.5 * (scan.points.min(0) + scan.points.max(0))
     extent = float(np.ptp(scan.points, axis=0).max())
     closeup = kind in CLOSEUP_SETS

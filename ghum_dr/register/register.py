@@ -120,7 +120,7 @@ class RegisterConfig:
                                       # term holds each vertex on the scan's surface, so a coarse mesh
                                       # keeps the chord error of its flat triangles (GHUML's body region
                                       # floor, 0.89 mm); measured on noise-free GHUML posed bodies: ICP
-                                      # 0.846 / 0.832 -> 0.793 / 0.779 mm (docs/registration.md, session 9)
+                                      # 0.846 / 0.832 -> 0.793 / 0.779 mm (docs/registration_history.md, session 9)
     hidden_depth: float = 0.003       # template vertices this far (m) behind the surface at their nearest scan
                                       # point are hidden (inside a fist), not missing: no template -> scan row
     landmark_weight: float = 1e-3     # per landmark (m^2), relative to the mean ICP residual^2;
@@ -148,7 +148,7 @@ class RegisterConfig:
                                       # (:func:`_rest_jacobian`; the eyeball-regressed joints held); off, they
                                       # hold all centres, which the re-posed mesh then does not. Noise-free world
                                       # hands, GHUML / GHUM s000_01 / 02: off 2.56 / 3.39 / 2.91 / 3.40 mm, on
-                                      # 2.60 / 2.98 / 2.50 / 3.11 at the same speed (docs/registration.md, session 14)
+                                      # 2.60 / 2.98 / 2.50 / 3.11 at the same speed (docs/registration_history.md, session 14)
     param_starts: int = 3             # stage-1 starts carried through stage 2, the lowest Chamfer kept: on the
                                       # small world's 6 posed GHUML bodies (calibrated landmarks) 1 start left
                                       # s000_02 at 26.9 mm, 3 starts 5.3 mm; mean 8.5 mm (session 6)
@@ -162,12 +162,12 @@ class RegisterConfig:
                                       # along its surface since those rounds began (not the hands'), relative
                                       # to the data term (0: off); they still move along their normals.
                                       # Noise-free GHUML s000_01 with the 1e-5 stiffness: body vertex error
-                                      # 5.16 -> 4.76 mm, ICP 0.793 -> 0.766 mm (docs/registration.md, session 11)
+                                      # 5.16 -> 4.76 mm, ICP 0.793 -> 0.766 mm (docs/registration_history.md, session 11)
     rest_prior: float = 0.0           # L2 pull of X-bar to the rest prior (posed scans), per vertex
     max_uncovered: float = 0.02       # warn (RegistrationWarning) when more of the scan's points than this lie
                                       # > OUTLIER_DISTANCE from the result: the 95 world-body results in
                                       # benchmarks/results leave <= 0.92 %, two landmark-free posed bodies
-                                      # that failed 5.5 / 16 % (docs/registration.md, session 16)
+                                      # that failed 5.5 / 16 % (docs/registration_history.md, session 16)
     seed: int = 0
 
 
@@ -764,8 +764,8 @@ def _check_coverage(prob: _Problem, posed: Posed, init_kind: str) -> float:
     that did not leaves a limb, or the whole body turned, off it."""
     uncovered = float(np.mean(prob.index.query(prob.scan.points, posed.vertices).distance >= OUTLIER_DISTANCE))
     if uncovered > prob.config.max_uncovered:
-        advice = ("It was started without landmarks: supply them (capture_landmarks, which also renders a scan "
-                  "without colour in grey) or an init pose." if init_kind.startswith(("yaw", "principal"))
+        advice = ("It was started without landmarks: supply them (capture_landmarks, which renders a scan without "
+                  "colour in grey) or an init pose." if init_kind.startswith(("yaw", "principal"))
                   else "Check the landmarks, or crop what is not the body out of the scan.")
         warnings.warn(f"register_scan: {100 * uncovered:.1f}% of the {prob.kind} scan's points lie more than "
                       f"{100 * OUTLIER_DISTANCE:.0f} cm from the registered template (a converged registration "
@@ -925,7 +925,7 @@ def _restart_hands(prob: _Problem, rest: np.ndarray, theta, translation, beta, h
     5.8 / 8.6 to 3.8 / 5.5 / 1.9 mm). A wrist that stage 2 left turned misranks the
     gestures: screened on the refined wrist, GHUM's noise-free s000_01 pinch went from
     10.2 to 1.4 mm (the small world's crouch s001_01 lost: its left hand 2.5 -> 43.6 mm;
-    docs/registration.md, session 9).
+    docs/registration_history.md, session 9).
 
     The hand's finger landmarks stay out of these fits: MediaPipe's fingers in a fist
     were 2-11 cm off on GHUM's noise-free s000_02 and pulled every candidate open. After

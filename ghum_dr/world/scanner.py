@@ -135,16 +135,21 @@ class _Tracer:
     def trace(self, origins: np.ndarray, directions: np.ndarray):
         """origins, directions (N, 3) -> (triangle (N,) int64, -1 = miss; barycentric (N, 3);
         distance (N,), inf for a miss)."""
+        import drjit as dr
+
         mi = self._mi
         o = np.ascontiguousarray(origins.T, np.float32)
         d = np.ascontiguousarray(directions.T, np.float32)
         ray = mi.Ray3f(mi.Point3f(*(mi.Float(o[i]) for i in range(3))),
                        mi.Vector3f(*(mi.Float(d[i]) for i in range(3))))
         pi = self.scene.ray_intersect_preliminary(ray)
-        valid = np.asarray(pi.is_valid().numpy(), bool)
+        hit = pi.is_valid()
+        valid = np.asarray(hit.numpy(), bool)
         tri = np.where(valid, np.asarray(pi.prim_index.numpy(), np.int64), -1)
-        b1 = np.asarray(pi.prim_uv.x.numpy(), np.float64)
-        b2 = np.asarray(pi.prim_uv.y.numpy(), np.float64)
+        # A miss leaves prim_uv uninitialised, possibly signalling NaNs that numpy's cast
+        # flags as invalid: zero them on the Dr.Jit side.
+        b1 = np.asarray(dr.select(hit, pi.prim_uv.x, 0.0).numpy(), np.float64)
+        b2 = np.asarray(dr.select(hit, pi.prim_uv.y, 0.0).numpy(), np.float64)
         bary = np.where(valid[:, None], np.stack([1.0 - b1 - b2, b1, b2], 1), 0.0)
         dist = np.where(valid, np.asarray(pi.t.numpy(), np.float64), np.inf)
         return tri, bary, dist
