@@ -9,6 +9,7 @@ import numpy as np
 from ghum_dr.io import atomic_path, commit, write_mesh
 from ghum_dr.register.metrics import registration_metrics, scan_distance_per_vertex, vertex_errors
 from ghum_dr.register.register import _region_mask
+from ghum_dr.scenes.heatmap import save_heatmap_png
 
 
 def save_registration(out_dir, registration, model, scan_points, truth_vertices=None,
@@ -18,7 +19,8 @@ def save_registration(out_dir, registration, model, scan_points, truth_vertices=
     registration.npz (vertices, theta, translation, rest_vertices, model, ...),
     metrics.json (per-region ICP / Chamfer / vertex error in mm, timings, history),
     registered.ply (posed mesh) and heatmap.png (per-vertex error: against the ground
-    truth when given, else distance to the nearest scan point; front and back views).
+    truth when given, else distance to the nearest scan point; the mesh rendered front and
+    back, :func:`ghum_dr.scenes.heatmap.save_heatmap_png`).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -29,8 +31,8 @@ def save_registration(out_dir, registration, model, scan_points, truth_vertices=
         error, label = scan_distance_per_vertex(registration.vertices, scan_points), "distance to scan (mm)"
     kind = registration.report.get("kind", "body")
     shown = _region_mask(model, kind)     # a close-up's heatmap shows the region it scanned
-    heatmap_png(out / "heatmap.png", registration.vertices[shown], error[shown],
-                label if kind == "body" else f"{label}, {kind} region")
+    save_heatmap_png(out / "heatmap.png", registration.vertices, model.faces, {"registration": error},
+                     label if kind == "body" else f"{label}, {kind} region", mask=shown)
     write_mesh(out / "registered.ply", registration.vertices, model.faces)
     registration.save(out / "registration.npz")
     report = {"format": "ghum_dr.registration/1", "model": registration.model, "metrics": metrics,
@@ -47,25 +49,3 @@ def _jsonable(value):
     if isinstance(value, np.ndarray):
         return value.tolist()
     raise TypeError(f"not JSON-serialisable: {type(value)}")
-
-
-def heatmap_png(path, vertices: np.ndarray, error_mm: np.ndarray, label: str, vmax: float | None = None) -> str:
-    """Front and back point renderings of ``vertices`` coloured by ``error_mm`` (PNG)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    vmax = vmax or max(float(np.percentile(error_mm, 98)), 1e-3)
-    fig, axes = plt.subplots(1, 2, figsize=(8, 6), dpi=100)
-    for ax, sign, title in zip(axes, (1, -1), ("front", "back")):
-        order = np.argsort(sign * vertices[:, 2])          # painter's order: far points first
-        sc = ax.scatter(sign * vertices[order, 0], vertices[order, 1], c=error_mm[order], s=1.5,
-                        cmap="inferno", vmin=0, vmax=vmax, linewidths=0)
-        ax.set_aspect("equal")
-        ax.set_title(title)
-        ax.axis("off")
-    fig.colorbar(sc, ax=axes, label=label, shrink=0.8)
-    path, tmp = atomic_path(path)
-    fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return commit(tmp, path)

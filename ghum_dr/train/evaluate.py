@@ -78,43 +78,20 @@ def evaluate(artist: GhumModel, variants: dict, variant_shapes: dict, test: Regi
 
 def save_heatmaps(model: GhumModel, per_vertex: dict, path: Path) -> None:
     """Front views of the rest mesh coloured by mean per-vertex error (mm), one per model."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ghum_dr.scenes.heatmap import save_heatmap_png
 
-    v = model.rest_vertices
-    vmax = max(float(np.percentile(1e3 * e, 98)) for e in per_vertex.values())
-    fig, axes = plt.subplots(1, len(per_vertex), figsize=(3.2 * len(per_vertex), 5), squeeze=False)
-    order = np.argsort(v[:, 2])
-    for ax, (name, e) in zip(axes[0], per_vertex.items()):
-        sc = ax.scatter(v[order, 0], v[order, 1], c=1e3 * e[order], s=1, cmap="inferno", vmin=0, vmax=vmax)
-        ax.set_title(f"{name}: {1e3 * e.mean():.2f} mm")
-        ax.set_aspect("equal")
-        ax.axis("off")
-    fig.colorbar(sc, ax=axes[0].tolist(), label="mean vertex error (mm)")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    panels = {f"{name}: {1e3 * e.mean():.2f} mm": 1e3 * np.asarray(e) for name, e in per_vertex.items()}
+    save_heatmap_png(path, model.rest_vertices, model.faces, panels, "mean vertex error (mm)", views=("front",))
 
 
 def save_difference(model: GhumModel, before: np.ndarray, after: np.ndarray, path: Path, title: str) -> None:
     """Front and back views of ``before - after`` per-vertex error (mm; red: after is better)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ghum_dr.scenes.heatmap import save_heatmap_png
 
-    v, d = model.rest_vertices, 1e3 * (before - after)
+    d = 1e3 * (np.asarray(before) - np.asarray(after))
     limit = max(float(np.percentile(np.abs(d), 99)), 1e-3)
-    fig, axes = plt.subplots(1, 2, figsize=(7, 5))
-    for ax, sign, name in zip(axes, (1, -1), ("front", "back")):
-        order = np.argsort(sign * v[:, 2])
-        sc = ax.scatter(sign * v[order, 0], v[order, 1], c=d[order], s=1, cmap="coolwarm", vmin=-limit, vmax=limit)
-        ax.set_title(name)
-        ax.set_aspect("equal")
-        ax.axis("off")
-    fig.suptitle(f"{title}: mean {d.mean():+.3f} mm")
-    fig.colorbar(sc, ax=axes.tolist(), label="mm")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_heatmap_png(path, model.rest_vertices, model.faces, {"difference": d}, "mm", cmap="coolwarm",
+                     vmin=-limit, vmax=limit, title=f"{title}: mean {d.mean():+.3f} mm")
 
 
 def plot_curves(report: dict, out: Path) -> None:
