@@ -24,12 +24,13 @@ def value_colours(values: np.ndarray, cmap: str = "inferno", vmin: float = 0.0, 
     :func:`default_vmax` of the masked values."""
     from matplotlib import colormaps
 
+    from ghum_dr.scenes.render import srgb_to_linear
+
     values = np.asarray(values, np.float64)
     mask = np.ones(len(values), bool) if mask is None else np.asarray(mask, bool)
     vmax = default_vmax(values[mask]) if vmax is None else vmax
     t = np.clip((values - vmin) / max(vmax - vmin, 1e-12), 0.0, 1.0)
-    srgb = colormaps[cmap](np.nan_to_num(t))[:, :3]
-    linear = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
+    linear = srgb_to_linear(colormaps[cmap](np.nan_to_num(t))[:, :3])
     linear[~mask] = OUTSIDE_GREY
     return linear
 
