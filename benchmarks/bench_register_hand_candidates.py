@@ -70,8 +70,8 @@ def main(argv=None) -> dict:
     reg = register_scan(scan, model, kind="body", landmarks=landmarks)
     entry = {"landmarks": status, "register_seconds": round(time.perf_counter() - t0, 1),
              "registration": score(reg.vertices)}
-    candidates = {"chosen (refined)": reg.theta[fingers],
-                  "truth": np.asarray(truth_record.params["theta"], float)[fingers]}
+    true_angles = np.asarray(truth_record.params["theta"], float)[fingers]
+    candidates = {"chosen (refined)": reg.theta[fingers], "truth": true_angles}
     for name in args.gestures or sorted(POSES):
         candidates[name] = gesture_pose(name, args.side, skeleton=model.skeleton)[fingers]
     acap_only = RegisterConfig(param_iterations=0, hand_restart_iterations=0, acap_pose_iterations=0)
@@ -82,9 +82,8 @@ def main(argv=None) -> dict:
         theta = model.skeleton.clamp(theta)
         fitted = register_scan(scan, model, kind="body", landmarks=landmarks, config=acap_only,
                                init={"theta": theta, "translation": reg.translation, "beta_b": reg.beta_b})
-        results[name] = {**score(fitted.vertices),
-                         "finger_angle_error_deg": round(float(np.degrees(np.abs(
-                             theta[fingers] - np.asarray(truth_record.params["theta"], float)[fingers])).mean()), 2)}
+        angle_error = np.degrees(np.abs(theta[fingers] - true_angles)).mean()
+        results[name] = {**score(fitted.vertices), "finger_angle_error_deg": round(float(angle_error), 2)}
         print(f"{name:>18}: {results[name]}", flush=True)
     lowest = min((n for n in results if n != "truth"), key=lambda n: results[n]["hand_icp_mm"])
     entry.update(candidates=results, lowest_icp_candidate=lowest)

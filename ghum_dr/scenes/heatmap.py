@@ -93,10 +93,11 @@ def save_heatmap_png(path, vertices: np.ndarray, faces: np.ndarray, panels: dict
               for name, values in panels.items()}
     n = len(panels) * len(views)
     fig, axes = plt.subplots(1, n, figsize=(2.6 * n + 1.2, 4.4), dpi=100, squeeze=False)
-    for ax, (name, view, image) in zip(axes[0], [(k, v, im) for k, ims in images.items()
-                                                  for v, im in zip(views, ims)]):
+    tiles = [(name, view, image) for name, ims in images.items() for view, image in zip(views, ims)]
+    for ax, (name, view, image) in zip(axes[0], tiles):
         ax.imshow(image)
-        ax.set_title(view if len(panels) == 1 else f"{name}, {view}" if len(views) > 1 else name, fontsize=9)
+        label_parts = ([name] if len(panels) > 1 else []) + ([view] if len(views) > 1 else [])
+        ax.set_title(", ".join(label_parts) or name, fontsize=9)
         ax.axis("off")
     fig.colorbar(ScalarMappable(Normalize(vmin, vmax), cmap), ax=axes[0].tolist(), label=label, shrink=0.8,
                  extend="max" if vmin == 0 else "both")
